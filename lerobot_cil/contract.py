@@ -1,0 +1,30 @@
+"""The dataset contract shared by the truck, the simulator and the converters.
+
+Every producer writes these names and every consumer reads them by name, never by position.
+"""
+
+from typing import Final
+
+# High-level commands, in the paper's order. The index is what datasets store in `command.pos`.
+COMMAND_NAMES: Final = ("follow", "left", "straight", "right")
+FOLLOW, LEFT, STRAIGHT, RIGHT = range(4)
+NUM_COMMANDS: Final = len(COMMAND_NAMES)
+
+# Columns of `observation.state`.
+SPEED_COLUMN: Final = "speed.vel"  # forward speed, m/s
+COMMAND_COLUMN: Final = "command.pos"  # command index, see COMMAND_NAMES
+
+# Columns of `action`, both in [-1, 1].
+STEERING_COLUMN: Final = "steering.pos"  # -1 full left ... +1 full right
+THROTTLE_COLUMN: Final = "throttle.pos"  # +1 full forward ... -1 full brake / reverse
+ACTION_NAMES: Final = (STEERING_COLUMN, THROTTLE_COLUMN)
+
+# Cameras: `center` is the only one used at test time; `left`/`right` are yawed +-30 degrees.
+CAMERA_NAMES: Final = ("center", "left", "right")
+IMAGE_KEY_PREFIX: Final = "observation.images."
+STATE_KEY: Final = "observation.state"
+ACTION_KEY: Final = "action"
+
+
+def image_key(camera: str) -> str:
+    return f"{IMAGE_KEY_PREFIX}{camera}"

@@ -1,0 +1,60 @@
+"""Writing datasets in the contract's schema with stock `LeRobotDataset.create`."""
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from lerobot_cil.contract import (
+    ACTION_KEY,
+    ACTION_NAMES,
+    COMMAND_COLUMN,
+    SPEED_COLUMN,
+    STATE_KEY,
+    image_key,
+)
+
+
+def contract_features(
+    cameras: Sequence[str],
+    image_shape: tuple[int, int],
+    use_videos: bool = True,
+    extra_state: Sequence[str] = (),
+) -> dict[str, dict[str, Any]]:
+    """LeRobot feature specs: the cameras, `observation.state` and `action` with their names."""
+    height, width = image_shape
+    features: dict[str, dict[str, Any]] = {
+        image_key(camera): {
+            "dtype": "video" if use_videos else "image",
+            "shape": (height, width, 3),
+            "names": ["height", "width", "channels"],
+        }
+        for camera in cameras
+    }
+    state_names = [SPEED_COLUMN, COMMAND_COLUMN, *extra_state]
+    features[STATE_KEY] = {"dtype": "float32", "shape": (len(state_names),), "names": state_names}
+    features[ACTION_KEY] = {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)}
+    return features
+
+
+def create_dataset(
+    repo_id: str,
+    root: str | Path,
+    fps: int,
+    features: dict[str, dict[str, Any]],
+    robot_type: str,
+    use_videos: bool = True,
+):
+    """A new LeRobot dataset at `root`; refuses to overwrite an existing one."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if root.exists() and any(root.iterdir()):
+        raise FileExistsError(f"{root} already holds data; choose another --root or remove it first")
+    return LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=fps,
+        features=features,
+        root=root,
+        robot_type=robot_type,
+        use_videos=use_videos,
+    )

@@ -1,0 +1,330 @@
+"""Configurations of the conditional imitation learning policies.
+
+Defaults follow the paper's "Network Details" section (Codevilla et al., ICRA 2018): a 200x88 image,
+8 conv layers and 2 FC-512 layers for the image module, a speed module FC 128-128, a joint FC-512
+layer, one FC 256-256 branch per command, a speed-prediction branch, and Adam at lr 2e-4 with
+batches of 120. Every row of the paper's Table 1 that is about the model is an option here.
+"""
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
+from lerobot.optim import AdamConfig
+
+from lerobot_cil.contract import (
+    ACTION_KEY,
+    COMMAND_COLUMN,
+    SPEED_COLUMN,
+    STATE_KEY,
+    STEERING_COLUMN,
+    THROTTLE_COLUMN,
+    image_key,
+)
+from lerobot_cil.policies.augmentation import PhotometricAugmentationConfig
+
+# One conv layer of the image module: (out_channels, kernel_size, stride).
+ConvSpec = tuple[int, int, int]
+
+# The paper's image module: kernel 5 then 3, stride 2 at layers 1, 3 and 5, 32 -> 256 channels.
+PAPER_CONV_LAYERS: tuple[ConvSpec, ...] = (
+    (32, 5, 2),
+    (32, 3, 1),
+    (64, 3, 2),
+    (64, 3, 1),
+    (128, 3, 2),
+    (128, 3, 1),
+    (256, 3, 1),
+    (256, 3, 1),
+)
+# The "shallow net" ablation of Table 1 (the paper gives no details): half the conv layers, one FC.
+SHALLOW_CONV_LAYERS: tuple[ConvSpec, ...] = ((32, 5, 2), (64, 3, 2), (128, 3, 2), (256, 3, 2))
+
+
+@dataclass
+class CILConfig(PreTrainedConfig):
+    """Options shared by both CIL architectures.
+
+    Inputs are selected by name: the camera `observation.images.<camera>`, and the columns
+    `speed_column`, `command_column` and `goal_columns` of `observation.state`, whose names are
+    read from the dataset (`state_names`, filled in by `lerobot-train`). Other state columns are
+    ignored. The command is never normalized; the speed is (STATE: MEAN_STD).
+    """
+
+    # Inputs and outputs, by name.
+    camera: str = "center"
+    side_cameras: tuple[str, ...] = ("left", "right")
+    speed_column: str = SPEED_COLUMN
+    command_column: str = COMMAND_COLUMN
+    state_names: list[str] | None = None
+    action_names: list[str] | None = None
+
+    # Image geometry: frames are cropped (fractions of the height) then resized to `image_size`
+    # inside the preprocessor, so datasets may hold larger frames than the network's input.
+    image_size: tuple[int, int] = (88, 200)  # (height, width)
+    crop_top: float = 0.0
+    crop_bottom: float = 0.0
+
+    # Network.
+    image_module: Literal["paper", "shallow"] = "paper"
+    image_fc_sizes: tuple[int, ...] = (512, 512)
+    use_speed_input: bool = True  # the paper's truck did without: its speed estimate was too noisy
+    speed_fc_sizes: tuple[int, ...] = (128, 128)
+    joint_fc_size: int = 512
+    branch_fc_sizes: tuple[int, ...] = (256, 256)
+    predict_speed: bool = True
+    speed_branch_fc_sizes: tuple[int, ...] = (256, 256)
+    conv_dropout: float = 0.2
+    fc_dropout: float = 0.5
+    branch_dropout: float = 0.5
+
+    # Loss: sum over outputs of lambda * squared error, on the sample's own branch only.
+    action_loss_weights: dict[str, float] = field(
+        default_factory=lambda: {STEERING_COLUMN: 1.0, THROTTLE_COLUMN: 1.0}
+    )
+    speed_loss_weight: float = 0.05
+    # Give every command present in a batch the same total weight, as the paper's balanced batches do.
+    balance_commands: bool = True
+
+    # Training-time photometric augmentation (never geometric).
+    use_augmentation: bool = True
+    augmentation: PhotometricAugmentationConfig = field(default_factory=PhotometricAugmentationConfig)
+
+    # Side cameras: when their frames are in the batch, this share of the samples is drawn from a
+    # side camera instead of the centre one, with the steering label corrected by
+    # gain * yaw (radians): towards the road centre, i.e. right for the left camera.
+    side_camera_probability: float = 0.5
+    side_camera_angle_deg: float = 30.0
+    side_camera_steering_gain: float = 0.6
+
+    # Inference post-processing known from the authors' CARLA agent (off by default).
+    brake_threshold: float = 0.0  # negative throttle smaller than this in magnitude becomes 0
+    max_speed: float | None = None  # m/s; at or above it positive throttle is cut
+    avoid_stopping: bool = False  # push the car on when it stands but predicts it should move
+    avoid_stopping_speed: float = 0.5  # m/s: "standing" below this
+    avoid_stopping_predicted_speed: float = 1.5  # m/s: "should move" above this
+    avoid_stopping_throttle: float = 0.5
+
+    # Speed: float32 or bfloat16 autocast (lerobot-train reads `dtype` for its mixed precision).
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    channels_last: bool = True
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    # Optimizer (paper: Adam, lr 2e-4, minibatches of 120; set --batch_size=120 in lerobot-train).
+    optimizer_lr: float = 2e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 10.0
+
+    # Nothing is pushed unless asked, so `lerobot-train` needs no --policy.repo_id.
+    push_to_hub: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.normalization_mapping.get("ACTION", NormalizationMode.IDENTITY) != NormalizationMode.IDENTITY:
+            raise ValueError(
+                "CIL policies predict actions in the contract's [-1, 1] range directly; "
+                "normalization_mapping['ACTION'] must be IDENTITY "
+                f"(got {self.normalization_mapping['ACTION']})."
+            )
+        if len(self.image_size) != 2 or min(self.image_size) <= 0:
+            raise ValueError(f"image_size must be (height, width) > 0, got {self.image_size}")
+        if not (self.crop_top >= 0.0 and self.crop_bottom >= 0.0 and self.crop_top + self.crop_bottom < 1.0):
+            raise ValueError(
+                f"crop_top and crop_bottom are fractions of the height with a sum below 1, "
+                f"got {self.crop_top} and {self.crop_bottom}"
+            )
+        for name in ("conv_dropout", "fc_dropout", "branch_dropout", "side_camera_probability"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if self.brake_threshold < 0:
+            raise ValueError(f"brake_threshold must be >= 0, got {self.brake_threshold}")
+
+    # --- what LeRobot asks of a policy config -------------------------------------------------
+
+    def conditioning_type(self) -> Literal["command", "goal", "none"]:
+        return "command"
+
+    @property
+    def conv_layers(self) -> tuple[ConvSpec, ...]:
+        return SHALLOW_CONV_LAYERS if self.image_module == "shallow" else PAPER_CONV_LAYERS
+
+    @property
+    def image_fc(self) -> tuple[int, ...]:
+        return self.image_fc_sizes[:1] if self.image_module == "shallow" else self.image_fc_sizes
+
+    @property
+    def camera_key(self) -> str:
+        return image_key(self.camera)
+
+    @property
+    def side_camera_keys(self) -> tuple[str, ...]:
+        return tuple(image_key(c) for c in self.side_cameras)
+
+    @property
+    def goal_column_names(self) -> tuple[str, ...]:
+        return ()
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def set_dataset_feature_metadata(self, dataset_features: dict[str, Any]) -> None:
+        """Called by LeRobot's `make_policy` with the dataset's features: keep the column names."""
+        state = dataset_features.get(STATE_KEY)
+        if state is not None and state.get("names"):
+            self.state_names = _flat_names(state["names"])
+        action = dataset_features.get(ACTION_KEY)
+        if action is not None and action.get("names"):
+            self.action_names = _flat_names(action["names"])
+
+    def required_state_columns(self) -> list[str]:
+        columns = []
+        if self.use_speed_input or self.predict_speed:
+            columns.append(self.speed_column)
+        if self.conditioning_type() == "command":
+            columns.append(self.command_column)
+        columns.extend(self.goal_column_names)
+        return columns
+
+    def validate_features(self) -> None:
+        """Fail early, naming what is missing, instead of training on the wrong inputs."""
+        images = sorted(k for k, f in self.input_features.items() if f.type is FeatureType.VISUAL)
+        if self.camera_key not in self.input_features:
+            raise ValueError(
+                f"The CIL policy needs the camera '{self.camera_key}', but the dataset has "
+                f"{images or 'no cameras'}. Record it, or pick one with --policy.camera=<name>."
+            )
+        shape = self.input_features[self.camera_key].shape
+        if len(shape) != 3 or shape[0] != 3:
+            raise ValueError(f"'{self.camera_key}' must hold RGB frames (3, H, W), got shape {tuple(shape)}")
+        required = self.required_state_columns()
+        if required:
+            if STATE_KEY not in self.input_features:
+                raise ValueError(
+                    f"The CIL policy reads {required} from '{STATE_KEY}', which the dataset does not have."
+                )
+            if not self.state_names:
+                raise ValueError(
+                    f"The column names of '{STATE_KEY}' are unknown, so {required} cannot be found. "
+                    "The dataset's features must name them (the contract: ['speed.vel', 'command.pos', ...])."
+                )
+            state_dim = self.input_features[STATE_KEY].shape[0]
+            if len(self.state_names) != state_dim:
+                raise ValueError(
+                    f"'{STATE_KEY}' has {state_dim} values but {len(self.state_names)} names {self.state_names}"
+                )
+            missing = [c for c in required if c not in self.state_names]
+            if missing:
+                hint = (
+                    " A dataset without commands can only train a non-conditional model "
+                    "(--policy.type=cil_command_input --policy.conditioning=none)."
+                    if self.command_column in missing
+                    else ""
+                )
+                raise ValueError(
+                    f"'{STATE_KEY}' has the columns {self.state_names}, but the policy needs {missing}.{hint}"
+                )
+        action = self.output_features.get(ACTION_KEY)
+        if action is None:
+            raise ValueError(f"The dataset has no '{ACTION_KEY}' feature to imitate.")
+        names = self.action_names or [STEERING_COLUMN, THROTTLE_COLUMN][: action.shape[0]]
+        if len(names) != action.shape[0]:
+            raise ValueError(f"'{ACTION_KEY}' has {action.shape[0]} values but names {names}")
+        self.action_names = list(names)
+        unknown = [k for k in self.action_loss_weights if k not in names]
+        if unknown:
+            raise ValueError(f"action_loss_weights names {unknown}, which are not action columns {names}")
+
+    @property
+    def present_side_camera_keys(self) -> tuple[str, ...]:
+        return tuple(k for k in self.side_camera_keys if k in self.input_features)
+
+    def state_index(self, column: str) -> int:
+        assert self.state_names is not None
+        return self.state_names.index(column)
+
+    def image_feature(self) -> PolicyFeature:
+        return self.input_features[self.camera_key]
+
+
+@PreTrainedConfig.register_subclass("cil_branched")
+@dataclass
+class BranchedCILConfig(CILConfig):
+    """The paper's `branched` network: the command selects one of `num_branches` heads."""
+
+    num_branches: int = 4
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.num_branches < 1:
+            raise ValueError(f"num_branches must be >= 1, got {self.num_branches}")
+
+
+@PreTrainedConfig.register_subclass("cil_command_input")
+@dataclass
+class CommandInputCILConfig(CILConfig):
+    """The paper's `command input` network, and the two baselines built on the same layout.
+
+    conditioning="command": the one-hot command goes through its own module (FC 128-128) whose
+        output is concatenated with the image and speed features.
+    conditioning="goal": the same, with a goal vector read from `goal_columns` of the state
+        (the goal-conditional baseline).
+    conditioning="none": no command at all (the non-conditional baseline).
+    """
+
+    conditioning: Literal["command", "goal", "none"] = "command"
+    num_commands: int = 4
+    command_fc_sizes: tuple[int, ...] = (128, 128)
+    goal_columns: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.conditioning not in ("command", "goal", "none"):
+            raise ValueError(f"conditioning must be 'command', 'goal' or 'none', got {self.conditioning!r}")
+        if self.conditioning == "goal" and not self.goal_columns:
+            raise ValueError(
+                "conditioning='goal' needs goal_columns, the state columns holding the goal vector "
+                "(e.g. --policy.goal_columns='[goal.x, goal.y]')"
+            )
+
+    def conditioning_type(self) -> Literal["command", "goal", "none"]:
+        return self.conditioning
+
+    @property
+    def goal_column_names(self) -> tuple[str, ...]:
+        return tuple(self.goal_columns) if self.conditioning == "goal" else ()
+
+
+def _flat_names(names: Any) -> list[str]:
+    """Dataset feature names are a list, or (older layouts) a dict holding one list."""
+    if isinstance(names, dict):
+        names = next(iter(names.values()))
+    return [str(n) for n in names]

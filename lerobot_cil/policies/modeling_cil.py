@@ -1,0 +1,367 @@
+"""The conditional imitation learning networks and their LeRobot policies.
+
+`BranchedCILPolicy` (cil_branched): image, speed -> joint features -> one head per command, the
+command picking the head. `CommandInputCILPolicy` (cil_command_input): the command (or a goal
+vector, or nothing) is one more input module and a single head follows. Both predict the speed
+from the image features as an auxiliary task.
+"""
+
+import math
+from contextlib import nullcontext
+
+import torch
+import torch.nn.functional as F
+from lerobot.policies.pretrained import PreTrainedPolicy
+from torch import Tensor, nn
+
+from lerobot_cil.contract import ACTION_KEY, NUM_COMMANDS, STATE_KEY, STEERING_COLUMN, THROTTLE_COLUMN
+from lerobot_cil.policies.augmentation import PhotometricAugmentation
+from lerobot_cil.policies.configuration_cil import (
+    BranchedCILConfig,
+    CILConfig,
+    CommandInputCILConfig,
+    ConvSpec,
+)
+from lerobot_cil.policies.processor_cil import COMMAND_KEY, neutralize_non_finite
+
+
+def fc_stack(in_features: int, sizes: tuple[int, ...], dropout: float) -> nn.Sequential:
+    """Fully connected hidden layers: Linear -> Dropout -> ReLU, as in the paper."""
+    layers: list[nn.Module] = []
+    for size in sizes:
+        layers += [nn.Linear(in_features, size), nn.Dropout(dropout), nn.ReLU(inplace=True)]
+        in_features = size
+    return nn.Sequential(*layers)
+
+
+def head(in_features: int, hidden: tuple[int, ...], out_features: int, dropout: float) -> nn.Sequential:
+    return nn.Sequential(fc_stack(in_features, hidden, dropout), nn.Linear(hidden[-1], out_features))
+
+
+class ImageModule(nn.Module):
+    """Conv layers (no padding, batch norm, dropout, ReLU) then fully connected layers."""
+
+    def __init__(
+        self,
+        image_size: tuple[int, int],
+        conv_layers: tuple[ConvSpec, ...],
+        fc_sizes: tuple[int, ...],
+        conv_dropout: float,
+        fc_dropout: float,
+    ):
+        super().__init__()
+        layers: list[nn.Module] = []
+        channels = 3
+        for out_channels, kernel, stride in conv_layers:
+            layers += [
+                nn.Conv2d(channels, out_channels, kernel, stride=stride, bias=False),
+                nn.BatchNorm2d(out_channels),
+                nn.Dropout2d(conv_dropout) if conv_dropout > 0 else nn.Identity(),
+                nn.ReLU(inplace=True),
+            ]
+            channels = out_channels
+        self.convs = nn.Sequential(*layers)
+        height, width = image_size
+        for _, kernel, stride in conv_layers:
+            height, width = (height - kernel) // stride + 1, (width - kernel) // stride + 1
+        if height < 1 or width < 1:
+            raise ValueError(f"image_size {image_size} is too small for {len(conv_layers)} conv layers")
+        self.flat_features = channels * height * width  # 8192 for the paper's 88x200 input
+        self.fc = fc_stack(self.flat_features, fc_sizes, fc_dropout)
+        self.out_features = fc_sizes[-1]
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.fc(torch.flatten(self.convs(images), 1))
+
+
+class CILNetwork(nn.Module):
+    """image (+ speed) (+ command or goal) -> joint layer -> one or several action heads."""
+
+    def __init__(self, config: CILConfig, num_heads: int, condition_dim: int):
+        super().__init__()
+        self.image = ImageModule(
+            config.image_size, config.conv_layers, config.image_fc, config.conv_dropout, config.fc_dropout
+        )
+        joint_in = self.image.out_features
+        self.speed = None
+        if config.use_speed_input:
+            self.speed = fc_stack(1, config.speed_fc_sizes, config.fc_dropout)
+            joint_in += config.speed_fc_sizes[-1]
+        self.condition = None
+        if condition_dim > 0:
+            sizes = getattr(config, "command_fc_sizes", (128, 128))
+            self.condition = fc_stack(condition_dim, sizes, config.fc_dropout)
+            joint_in += sizes[-1]
+        self.joint = fc_stack(joint_in, (config.joint_fc_size,), config.fc_dropout)
+        action_dim = config.output_features[ACTION_KEY].shape[0]
+        self.heads = nn.ModuleList(
+            head(config.joint_fc_size, config.branch_fc_sizes, action_dim, config.branch_dropout)
+            for _ in range(num_heads)
+        )
+        self.speed_head = None
+        if config.predict_speed:
+            self.speed_head = head(
+                self.image.out_features, config.speed_branch_fc_sizes, 1, config.branch_dropout
+            )
+
+    def forward(
+        self, images: Tensor, speed: Tensor | None, condition: Tensor | None
+    ) -> tuple[Tensor, Tensor | None]:
+        """Returns the actions of every head (B, heads, action_dim) and the predicted speed (B, 1)."""
+        image_features = self.image(images)
+        features = [image_features]
+        if self.speed is not None:
+            features.append(self.speed(speed))
+        if self.condition is not None:
+            features.append(self.condition(condition))
+        joint = self.joint(torch.cat(features, dim=1))
+        actions = torch.stack([h(joint) for h in self.heads], dim=1)
+        predicted_speed = self.speed_head(image_features) if self.speed_head is not None else None
+        return actions, predicted_speed
+
+
+def command_balancing_weights(commands: Tensor, num_commands: int) -> Tensor:
+    """Per-sample weights summing to 1 that give each command present in the batch an equal share.
+
+    The weighted mean of a batch's losses equals the plain mean over a batch holding the same number
+    of samples of each of those commands, which is what the paper's balanced minibatches compute.
+    """
+    counts = torch.bincount(commands, minlength=num_commands).to(torch.float32)
+    present = (counts > 0).sum()
+    return 1.0 / (present * counts[commands])
+
+
+class CILPolicy(PreTrainedPolicy):
+    """What both CIL architectures share: inputs by name, loss, augmentation, safe inference."""
+
+    config_class = CILConfig
+    name = "cil"
+
+    def __init__(self, config: CILConfig, dataset_stats: dict | None = None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config: CILConfig = config
+        self.network = CILNetwork(config, self.num_heads(), self.condition_dim())
+        self.augment = PhotometricAugmentation(config.augmentation) if config.use_augmentation else None
+        action_names = config.action_names or []
+        self.steering_index = action_names.index(STEERING_COLUMN) if STEERING_COLUMN in action_names else None
+        self.throttle_index = action_names.index(THROTTLE_COLUMN) if THROTTLE_COLUMN in action_names else None
+        weights = [config.action_loss_weights.get(n, 1.0) for n in action_names]
+        self.register_buffer(
+            "action_loss_weights", torch.tensor(weights, dtype=torch.float32), persistent=False
+        )
+        # Speed statistics, for the post-processing that reasons in m/s (the input is normalized).
+        mean, std = 0.0, 1.0
+        if dataset_stats and STATE_KEY in dataset_stats and config.speed_column in (config.state_names or []):
+            i = config.state_index(config.speed_column)
+            mean = float(torch.as_tensor(dataset_stats[STATE_KEY]["mean"]).flatten()[i])
+            std = float(torch.as_tensor(dataset_stats[STATE_KEY]["std"]).flatten()[i])
+        self.register_buffer("speed_mean", torch.tensor(mean, dtype=torch.float32))
+        self.register_buffer("speed_std", torch.tensor(std, dtype=torch.float32))
+
+    # --- architecture hooks --------------------------------------------------------------------
+
+    def num_heads(self) -> int:
+        return 1
+
+    def condition_dim(self) -> int:
+        return 0
+
+    def condition_input(self, batch: dict[str, Tensor], state: Tensor | None) -> Tensor | None:
+        return None
+
+    def select_heads(self, actions: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        return actions[:, 0]
+
+    # --- LeRobot policy interface ----------------------------------------------------------------
+
+    def get_optim_params(self) -> dict:
+        return self.parameters()
+
+    def reset(self) -> None:
+        """Nothing to reset: the policy is reactive (one frame in, one action out)."""
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Training loss: squared errors on the sample's own branch, weighted per command."""
+        images, target = self._training_images_and_target(batch)
+        if self.augment is not None and self.training:
+            images = self.augment(images)
+        actions, predicted_speed = self._run_network(images, batch)
+        prediction = self.select_heads(actions, batch).float()
+        squared = (prediction - target) ** 2
+        per_sample = (squared * self.action_loss_weights).sum(dim=1)
+        speed_error = None
+        if predicted_speed is not None:
+            speed_error = (predicted_speed.float().squeeze(1) - self._speed(batch).squeeze(1)) ** 2
+            per_sample = per_sample + self.config.speed_loss_weight * speed_error
+        weights = self._sample_weights(batch, per_sample)
+        loss = (weights * per_sample).sum()
+        info = {
+            f"mse_{name}": (weights * squared[:, i]).sum().item()
+            for i, name in enumerate(self.config.action_names or [])
+        }
+        if speed_error is not None:
+            info["mse_speed"] = (weights * speed_error).sum().item()
+        if reduction == "none":
+            # lerobot-train's sample weighting takes a per-sample loss and averages it itself.
+            return weights * per_sample * per_sample.shape[0], info
+        return loss, info
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        return self.select_action(batch).unsqueeze(1)
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """(B, action_dim) actions in [-1, 1]; non-finite outputs become neutral (0, 0)."""
+        self.eval()
+        images = self._center_images(batch)
+        actions, predicted_speed = self._run_network(images, batch)
+        action = self.select_heads(actions, batch).float()
+        action = self._post_process(action, batch, predicted_speed)
+        return neutralize_non_finite(action)
+
+    # --- pieces ------------------------------------------------------------------------------------
+
+    def _run_network(self, images: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+        if self.config.channels_last:
+            # Channels-last activations make the CPU convolutions ~1.4x faster. The weights stay
+            # contiguous: channels-last parameters give channels-last optimizer state, which
+            # safetensors refuses to save in a checkpoint.
+            images = images.contiguous(memory_format=torch.channels_last)
+        state = self._state(batch)
+        speed = self._speed(batch) if self.config.use_speed_input else None
+        condition = self.condition_input(batch, state)
+        autocast = (
+            torch.autocast(images.device.type, dtype=torch.bfloat16)
+            if self.config.dtype == "bfloat16"
+            else nullcontext()
+        )
+        with autocast:
+            return self.network(images, speed, condition)
+
+    def _state(self, batch: dict[str, Tensor]) -> Tensor | None:
+        if STATE_KEY not in batch or not self.config.state_names:
+            return None
+        return batch[STATE_KEY].reshape(-1, len(self.config.state_names)).float()
+
+    def _speed(self, batch: dict[str, Tensor]) -> Tensor:
+        state = self._state(batch)
+        if state is None:
+            raise KeyError(
+                f"'{STATE_KEY}' with the column '{self.config.speed_column}' is missing from the batch"
+            )
+        i = self.config.state_index(self.config.speed_column)
+        return state[:, i : i + 1]
+
+    def _commands(self, batch: dict[str, Tensor]) -> Tensor:
+        if COMMAND_KEY not in batch:
+            raise KeyError(
+                f"'{COMMAND_KEY}' is missing: run the batch through the policy's preprocessor "
+                "(make_pre_post_processors), which reads it from the state column "
+                f"'{self.config.command_column}'."
+            )
+        return batch[COMMAND_KEY].reshape(-1).long()
+
+    def _center_images(self, batch: dict[str, Tensor]) -> Tensor:
+        key = self.config.camera_key
+        if key not in batch:
+            cameras = sorted(k for k in batch if k.startswith("observation.images."))
+            raise KeyError(f"The policy needs '{key}', the batch has {cameras or 'no cameras'}")
+        return batch[key]
+
+    def _training_images_and_target(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The centre frames, with a share replaced by side-camera frames and a corrected steering."""
+        images = self._center_images(batch)
+        target = batch[ACTION_KEY].reshape(images.shape[0], -1).float()
+        side_keys = [k for k in self.config.side_camera_keys if k in batch]
+        p = self.config.side_camera_probability
+        if not self.training or len(side_keys) != 2 or p == 0 or self.steering_index is None:
+            return images, target
+        n = images.shape[0]
+        use_side = torch.rand(n, device=images.device) < p
+        which = torch.randint(0, 2, (n,), device=images.device)  # 0: first (left), 1: second (right)
+        left = use_side & (which == 0)
+        right = use_side & (which == 1)
+        mask = (1, 1, 1)
+        images = torch.where(left.view(-1, *mask), batch[side_keys[0]], images)
+        images = torch.where(right.view(-1, *mask), batch[side_keys[1]], images)
+        correction = self.config.side_camera_steering_gain * math.radians(self.config.side_camera_angle_deg)
+        # The left camera sees the road as if the car had turned left: the label steers back right.
+        shift = correction * (left.float() - right.float())
+        target = target.clone()
+        s = self.steering_index
+        target[:, s] = (target[:, s] + shift).clamp(-1.0, 1.0)
+        return images, target
+
+    def _sample_weights(self, batch: dict[str, Tensor], per_sample: Tensor) -> Tensor:
+        n = per_sample.shape[0]
+        # The paper balances the batches of the command-conditional models only.
+        if self.config.balance_commands and self.config.conditioning_type() == "command":
+            return command_balancing_weights(self._commands(batch), NUM_COMMANDS)
+        return torch.full((n,), 1.0 / n, device=per_sample.device)
+
+    def _post_process(
+        self, action: Tensor, batch: dict[str, Tensor], predicted_speed: Tensor | None
+    ) -> Tensor:
+        """The authors' agent's corrections: small brakes dropped, speed cap, no false stops."""
+        cfg = self.config
+        t = self.throttle_index
+        if t is None:
+            return action
+        action = action.clone()
+        throttle = action[:, t]
+        if cfg.brake_threshold > 0:
+            throttle = torch.where((throttle < 0) & (throttle > -cfg.brake_threshold), 0.0, throttle)
+        needs_speed = cfg.max_speed is not None or (cfg.avoid_stopping and predicted_speed is not None)
+        if needs_speed and self._state(batch) is not None:
+            speed = self._speed(batch).squeeze(1) * self.speed_std + self.speed_mean
+            if cfg.max_speed is not None:
+                throttle = torch.where(speed >= cfg.max_speed, throttle.clamp(max=0.0), throttle)
+            if cfg.avoid_stopping and predicted_speed is not None:
+                expected = predicted_speed.float().squeeze(1) * self.speed_std + self.speed_mean
+                stuck = (speed < cfg.avoid_stopping_speed) & (expected > cfg.avoid_stopping_predicted_speed)
+                throttle = torch.where(stuck, throttle.clamp(min=cfg.avoid_stopping_throttle), throttle)
+        action[:, t] = throttle
+        return action
+
+
+class BranchedCILPolicy(CILPolicy):
+    """cil_branched: the command is a switch between specialised heads."""
+
+    config_class = BranchedCILConfig
+    name = "cil_branched"
+
+    def num_heads(self) -> int:
+        return self.config.num_branches
+
+    def select_heads(self, actions: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        commands = self._commands(batch).to(actions.device)
+        if int(commands.max()) >= actions.shape[1]:
+            raise ValueError(f"command {int(commands.max())} has no branch ({actions.shape[1]} branches)")
+        index = commands.view(-1, 1, 1).expand(-1, 1, actions.shape[2])
+        return actions.gather(1, index).squeeze(1)
+
+
+class CommandInputCILPolicy(CILPolicy):
+    """cil_command_input: the command (or goal, or nothing) is one more input; a single head."""
+
+    config_class = CommandInputCILConfig
+    name = "cil_command_input"
+
+    def condition_dim(self) -> int:
+        cfg: CommandInputCILConfig = self.config  # type: ignore[assignment]
+        if cfg.conditioning == "command":
+            return cfg.num_commands
+        if cfg.conditioning == "goal":
+            return len(cfg.goal_columns)
+        return 0
+
+    def condition_input(self, batch: dict[str, Tensor], state: Tensor | None) -> Tensor | None:
+        cfg: CommandInputCILConfig = self.config  # type: ignore[assignment]
+        if cfg.conditioning == "command":
+            return F.one_hot(self._commands(batch), cfg.num_commands).float()
+        if cfg.conditioning == "goal":
+            assert state is not None
+            return state[:, [cfg.state_index(c) for c in cfg.goal_columns]]
+        return None
