@@ -1,0 +1,1 @@
+"""Benchmarks of the project's training, inference and data paths."""

@@ -1,0 +1,806 @@
+"""Throughput of the CIL stack, measured through LeRobot's own code paths.
+
+Sections (``--sections``, any of them):
+
+- ``train``: samples/s of a CIL policy (default ``cil_branched``, the paper's ≈7 M parameters at
+  88×200) trained the way ``lerobot-train`` does it: ``make_policy`` and ``make_pre_post_processors``,
+  a DataLoader with LeRobot's ``EpisodeAwareSampler`` over a ``LeRobotDataset`` returning uint8
+  frames, /255, preprocessor, ``policy.forward``, backward, gradient clipping, Adam step. Reported
+  twice: the full loop, and the model step alone on a batch already in memory. When the first is
+  well below the second, data loading starves the model.
+- ``inference``: batch-1 latency of the stock rollout path (``prepare_observation_for_inference``
+  → preprocessor → ``select_action`` → postprocessor) under ``torch.inference_mode()``.
+- ``data``: samples/s of random-access ``LeRobotDataset.__getitem__`` and of a DataLoader with 0, 2, …
+  workers on a 3-camera dataset, for video storage (torchcodec and PyAV decoding) and image storage.
+
+Training and inference run once per ``--dtypes`` entry (the policy's ``dtype``: float32, or
+bfloat16 autocast). The datasets are generated with ``lerobot_cil.synthetic`` in a temporary folder
+(or ``--root``, where they are kept and reused).
+
+Figures only mean something on an otherwise idle machine: while another process keeps the same
+cores busy, small torch ops slow down many times over (thread-pool contention).
+
+Example: ``lerobot-cil throughput --batch_size=120 --steps=20 --output=throughput.json``
+"""
+
+import argparse
+import importlib.metadata
+import json
+import logging
+import math
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from lerobot_cil.contract import CAMERA_NAMES, STATE_KEY
+
+logger = logging.getLogger(__name__)
+
+SECTIONS = ("train", "inference", "data")
+DTYPES = ("float32", "bfloat16")
+STORAGES = ("video", "image")
+BACKENDS = ("torchcodec", "pyav")
+POLICY_TYPES = ("cil_branched", "cil_command_input")
+TORCHCODEC_UNAVAILABLE = (
+    "torchcodec unavailable (install the system FFmpeg libraries, e.g. `apt-get install ffmpeg`)"
+)
+
+
+@dataclass
+class ThroughputOptions:
+    """What to measure and how much; every field is a ``--field=value`` flag of the same name."""
+
+    sections: tuple[str, ...] = SECTIONS
+    policy_type: str = "cil_branched"
+    device: str = "cpu"
+    threads: int | None = None  # torch threads of the main process; None keeps torch's default
+    dtypes: tuple[str, ...] = DTYPES
+    # Training (the paper's batch of 120) and, for the data section, the DataLoader batches.
+    batch_size: int = 120
+    steps: int = 10  # timed steps (training) and timed batches (data section DataLoaders)
+    warmup: int = 2  # untimed steps / batches / calls before each measurement
+    num_workers: int = 2  # workers of the training DataLoader
+    prefetch_factor: int = 4  # lerobot-train's default
+    mp_context: str = "spawn"  # lerobot-train's default DataLoader multiprocessing context
+    train_storage: str = "video"
+    video_backend: str = "auto"  # training and inference: auto = torchcodec if it decodes, else pyav
+    # Inference.
+    inference_calls: int = 200
+    # Data pipeline.
+    data_samples: int = 200  # timed random-access __getitem__ calls per variant
+    workers: tuple[int, ...] = (0, 2)
+    storages: tuple[str, ...] = STORAGES
+    backends: tuple[str, ...] = BACKENDS
+    # The generated 3-camera dataset.
+    frames: int = 600
+    episodes: int = 6
+    root: Path | None = None
+    output: Path | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_choices("sections", self.sections, SECTIONS)
+        _check_choices("dtypes", self.dtypes, DTYPES)
+        _check_choices("storages", self.storages, STORAGES)
+        _check_choices("backends", self.backends, BACKENDS)
+        _check_choices("policy_type", (self.policy_type,), POLICY_TYPES)
+        _check_choices("train_storage", (self.train_storage,), STORAGES)
+        _check_choices("video_backend", (self.video_backend,), ("auto", *BACKENDS))
+        positive = ("batch_size", "steps", "inference_calls", "data_samples", "frames", "episodes")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be at least 1, got {getattr(self, name)}")
+        if self.warmup < 0 or self.num_workers < 0 or any(w < 0 for w in self.workers):
+            raise ValueError("--warmup, --num_workers and --workers must not be negative")
+        if self.prefetch_factor < 1:
+            raise ValueError(f"--prefetch_factor must be at least 1, got {self.prefetch_factor}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"--threads must be at least 1, got {self.threads}")
+        if self.episodes > self.frames:
+            raise ValueError(f"--episodes ({self.episodes}) cannot exceed --frames ({self.frames})")
+        if self.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"--device={self.device} was asked for, but torch sees no CUDA device")
+
+
+def _check_choices(name: str, values: Sequence[str], allowed: Sequence[str]) -> None:
+    unknown = [v for v in values if v not in allowed]
+    if unknown or not values:
+        raise ValueError(
+            f"--{name} takes values among {', '.join(allowed)}; got {', '.join(values) or '(none)'}"
+        )
+
+
+# --- command line ----------------------------------------------------------------------------------
+
+
+def _words(text: str) -> tuple[str, ...]:
+    return tuple(w.strip() for w in text.split(",") if w.strip())
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(w) for w in _words(text))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    defaults = ThroughputOptions()
+    parser = argparse.ArgumentParser(
+        prog="lerobot-cil throughput",
+        description="Training samples/s, batch-1 inference latency and data pipeline samples/s of the "
+        "CIL policies, through LeRobot's own training, rollout and dataset code.",
+    )
+    add = parser.add_argument
+    add("--sections", type=_words, default=defaults.sections, help="comma list of train,inference,data")
+    add("--policy_type", default=defaults.policy_type, choices=POLICY_TYPES)
+    add("--device", default=defaults.device, help="cpu, cuda, cuda:1, ...")
+    add("--threads", type=int, default=None, help="torch threads of the main process (default: torch's)")
+    add("--dtypes", type=_words, default=defaults.dtypes, help="comma list of float32,bfloat16")
+    add("--batch_size", type=int, default=defaults.batch_size)
+    add("--steps", type=int, default=defaults.steps, help="timed training steps / DataLoader batches")
+    add("--warmup", type=int, default=defaults.warmup, help="untimed steps, batches or calls first")
+    add("--num_workers", type=int, default=defaults.num_workers, help="workers of the training DataLoader")
+    add("--prefetch_factor", type=int, default=defaults.prefetch_factor)
+    add("--mp_context", default=defaults.mp_context, choices=("spawn", "fork", "forkserver"))
+    add("--train_storage", default=defaults.train_storage, choices=STORAGES)
+    add("--video_backend", default=defaults.video_backend, choices=("auto", *BACKENDS))
+    add("--inference_calls", type=int, default=defaults.inference_calls)
+    add("--data_samples", type=int, default=defaults.data_samples, help="timed __getitem__ calls")
+    add("--workers", type=_ints, default=defaults.workers, help="comma list of DataLoader worker counts")
+    add("--storages", type=_words, default=defaults.storages, help="comma list of video,image")
+    add("--backends", type=_words, default=defaults.backends, help="comma list of torchcodec,pyav")
+    add("--frames", type=int, default=defaults.frames, help="frames of the generated dataset")
+    add("--episodes", type=int, default=defaults.episodes, help="episodes the frames are split into")
+    add("--root", type=Path, default=None, help="keep (and reuse) the generated datasets here")
+    add("--output", type=Path, default=None, help="write the results as JSON to this file")
+    add("--seed", type=int, default=defaults.seed)
+    return parser
+
+
+def parse_args(argv: Sequence[str] | None = None) -> ThroughputOptions:
+    parser = build_parser()
+    namespace = parser.parse_args(argv)
+    try:
+        return ThroughputOptions(**vars(namespace))
+    except ValueError as error:
+        parser.error(str(error))
+        raise  # parser.error exits; this keeps type checkers content
+
+
+# --- machine ---------------------------------------------------------------------------------------
+
+
+def _cpuinfo() -> tuple[str, set[str]]:
+    """The CPU model name and feature flags from /proc/cpuinfo (what is known where there is none)."""
+    model, flags = "", set()
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and not model:
+            model = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    return model or platform.processor() or "unknown", flags
+
+
+def machine_facts(device: torch.device) -> dict[str, Any]:
+    model, flags = _cpuinfo()
+    facts: dict[str, Any] = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "lerobot": importlib.metadata.version("lerobot"),
+        "torch_threads": torch.get_num_threads(),
+        "cpu_cores_available": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else os.cpu_count(),
+        "cpu_model": model,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        # What makes bfloat16 autocast fast on a CPU: AMX tiles, or at least AVX512-BF16.
+        "amx_bf16": "amx_bf16" in flags,
+        "avx512_bf16": "avx512_bf16" in flags,
+        "device": str(device),
+    }
+    if device.type == "cuda":
+        facts["device_name"] = torch.cuda.get_device_name(device)
+        facts["cuda_bf16"] = torch.cuda.is_bf16_supported()
+    return facts
+
+
+# --- datasets --------------------------------------------------------------------------------------
+
+
+@contextmanager
+def quiet_libraries() -> Iterator[None]:
+    """Keeps library chatter out of the report, restoring everything afterwards.
+
+    LeRobot logs a traceback of several screens each time it looks for a default video backend
+    while torchcodec cannot load; SVT-AV1 prints its whole configuration for every video it encodes;
+    `datasets` draws a progress bar per saved episode.
+    """
+    import datasets
+
+    fallback_logger = logging.getLogger("lerobot.utils.import_utils")
+    old_level = fallback_logger.level
+    fallback_logger.setLevel(logging.ERROR)
+    set_svt = "SVT_LOG" not in os.environ
+    if set_svt:
+        os.environ["SVT_LOG"] = "1"  # errors only
+    bars_were_on = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()
+    try:
+        yield
+    finally:
+        fallback_logger.setLevel(old_level)
+        if set_svt:
+            os.environ.pop("SVT_LOG", None)
+        if bars_were_on:
+            datasets.enable_progress_bars()
+
+
+def prepare_dataset(root: Path, storage: str, options: ThroughputOptions) -> Path:
+    """The 3-camera synthetic dataset in `storage` ("video" or "image") under `root`, written once."""
+    from lerobot_cil.synthetic import write_command_following_dataset
+
+    path = root / storage
+    if (path / "meta" / "info.json").exists():
+        logger.info("Reusing the %s dataset at %s", storage, path)
+        return path
+    per_episode = math.ceil(options.frames / options.episodes)
+    logger.info(
+        "Writing a %s dataset: %d episodes x %d frames, cameras %s, at %s",
+        storage,
+        options.episodes,
+        per_episode,
+        ",".join(CAMERA_NAMES),
+        path,
+    )
+    write_command_following_dataset(
+        path,
+        repo_id=f"local/cil_throughput_{storage}",
+        episodes=options.episodes,
+        frames_per_episode=per_episode,
+        cameras=CAMERA_NAMES,
+        use_videos=storage == "video",
+        seed=options.seed,
+    )
+    return path
+
+
+def open_dataset(path: Path, video_backend: str, delta_timestamps: dict[str, list] | None = None) -> Any:
+    """A training-style LeRobotDataset, as `lerobot.datasets.factory.make_dataset` builds it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(
+        f"local/{path.name}",
+        root=path,
+        delta_timestamps=delta_timestamps,
+        video_backend=video_backend,
+        return_uint8=True,
+    )
+
+
+def torchcodec_problem(video_path: Path) -> str | None:
+    """None when torchcodec decodes a frame of the dataset, else the first line of its error."""
+    try:
+        open_dataset(video_path, "torchcodec")[0]
+    except Exception as error:  # any failure to load or decode means "use PyAV"
+        lines = str(error).strip().splitlines()
+        return f"{type(error).__name__}: {lines[0] if lines else ''}".strip()
+    return None
+
+
+def _init_worker(worker_id: int) -> None:
+    # A worker is a process of its own: with torch's default thread count, workers and the model
+    # fight over the same cores and small ops slow down many times over.
+    torch.set_num_threads(1)
+
+
+def make_loader(
+    dataset: Any, num_workers: int, options: ThroughputOptions, device: torch.device
+) -> DataLoader:
+    """lerobot-train's DataLoader: episode-aware shuffled sampling, persistent workers."""
+    from lerobot.datasets import EpisodeAwareSampler
+
+    sampler = EpisodeAwareSampler(
+        dataset.meta.episodes["dataset_from_index"],
+        dataset.meta.episodes["dataset_to_index"],
+        episode_indices_to_use=dataset.episodes,
+        shuffle=True,
+        seed=options.seed,
+        absolute_to_relative_idx=dataset.absolute_to_relative_idx,
+    )
+    workers = num_workers > 0
+    return DataLoader(
+        dataset,
+        batch_size=options.batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        pin_memory=device.type == "cuda",
+        drop_last=False,
+        worker_init_fn=_init_worker if workers else None,
+        prefetch_factor=options.prefetch_factor if workers else None,
+        persistent_workers=workers,
+        multiprocessing_context=options.mp_context if workers else None,
+    )
+
+
+def _forever(loader: DataLoader) -> Iterator[dict[str, Any]]:
+    """Batches without end, epoch after epoch (lerobot-train's `cycle`)."""
+    while True:
+        yield from loader
+
+
+def _warn_prefetch(what: str, num_workers: int, timed: int, options: ThroughputOptions) -> None:
+    buffered = num_workers * options.prefetch_factor
+    if num_workers > 0 and timed < 2 * buffered:
+        logger.warning(
+            "%s: %d timed batches against %d that the workers can prefetch during warmup; "
+            "the figure leans towards the model's speed. Use --steps of %d or more for a steady state.",
+            what,
+            timed,
+            buffered,
+            2 * buffered,
+        )
+
+
+def _batch_len(batch: dict[str, Any]) -> int:
+    return len(batch["index"])
+
+
+# --- policy ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class PolicyBundle:
+    config: Any
+    policy: Any
+    preprocessor: Any
+    postprocessor: Any
+
+
+def build_policy(options: ThroughputOptions, dtype: str, meta: Any) -> PolicyBundle:
+    """The policy and its processors, made by LeRobot's factories as lerobot-train makes them."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    import lerobot_cil  # noqa: F401  (registers the CIL policy types)
+
+    config_class = PreTrainedConfig.get_choice_class(options.policy_type)
+    config = config_class(device=options.device, dtype=dtype)
+    policy = make_policy(config, ds_meta=meta)
+    preprocessor, postprocessor = make_pre_post_processors(config, dataset_stats=meta.stats)
+    return PolicyBundle(config, policy, preprocessor, postprocessor)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _autocast(device: torch.device, dtype: str) -> Callable[[], AbstractContextManager[Any]]:
+    """What lerobot-train's Accelerator wraps the forward pass in for the policy's `dtype`."""
+    if dtype == "bfloat16":
+        return lambda: torch.autocast(device.type, dtype=torch.bfloat16)
+    return nullcontext
+
+
+def _to_float_frames(batch: dict[str, Any], camera_keys: Sequence[str]) -> dict[str, Any]:
+    # As lerobot_train.py does after `next(dl_iter)`: datasets return uint8 frames for cheap IPC.
+    for key in camera_keys:
+        if key in batch and batch[key].dtype == torch.uint8:
+            batch[key] = batch[key].to(dtype=torch.float32) / 255.0
+    return batch
+
+
+# --- sections --------------------------------------------------------------------------------------
+
+
+def bench_train(
+    options: ThroughputOptions, dtype: str, dataset: Any, video_backend: str | None, device: torch.device
+) -> dict[str, Any]:
+    bundle = build_policy(options, dtype, dataset.meta)
+    policy, preprocessor = bundle.policy, bundle.preprocessor
+    optimizer_config = bundle.config.get_optimizer_preset()
+    optimizer = optimizer_config.build(policy.get_optim_params())
+    clip = optimizer_config.grad_clip_norm
+    autocast = _autocast(device, dtype)
+    camera_keys = dataset.meta.camera_keys
+    policy.train()
+
+    def step(batch: dict[str, Any]) -> float:
+        with autocast():
+            loss, _ = policy.forward(batch)
+        loss.backward()
+        if clip > 0:
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
+        optimizer.step()
+        optimizer.zero_grad()
+        return loss.item()  # lerobot-train logs it, which also waits for the device
+
+    # The model step alone, on one batch held in memory, while no DataLoader workers are alive.
+    batch = preprocessor(_to_float_frames(next(iter(make_loader(dataset, 0, options, device))), camera_keys))
+    batch_len = int(batch[bundle.config.camera_key].shape[0])
+    model_s = 0.0
+    for i in tqdm(range(options.warmup + options.steps), desc=f"train {dtype}: model step", unit="step"):
+        start = time.perf_counter()
+        step(batch)
+        _sync(device)
+        if i >= options.warmup:
+            model_s += time.perf_counter() - start
+    del batch
+
+    # The full loop in lerobot-train's order: next batch, /255, preprocessor, update.
+    _warn_prefetch(f"train {dtype}", options.num_workers, options.steps, options)
+    loader = make_loader(dataset, options.num_workers, options, device)
+    batches = _forever(loader)
+    loop_s = data_s = 0.0
+    samples = 0
+    loss = math.nan
+    try:
+        for i in tqdm(range(options.warmup + options.steps), desc=f"train {dtype}: full loop", unit="step"):
+            start = time.perf_counter()
+            raw = next(batches)
+            count = _batch_len(raw)
+            batch = preprocessor(_to_float_frames(raw, camera_keys))
+            loaded = time.perf_counter()
+            loss = step(batch)
+            _sync(device)
+            if i >= options.warmup:
+                data_s += loaded - start
+                loop_s += time.perf_counter() - start
+                samples += count
+    finally:
+        batches.close()
+        del loader  # shuts the persistent workers down
+    return {
+        "batch_size": options.batch_size,
+        "steps": options.steps,
+        "num_workers": options.num_workers,
+        "storage": options.train_storage,
+        "video_backend": video_backend,
+        "loop_samples_per_s": samples / loop_s,
+        "loop_step_ms": 1000 * loop_s / options.steps,
+        "data_ms": 1000 * data_s / options.steps,
+        "data_share": data_s / loop_s,
+        "model_samples_per_s": batch_len * options.steps / model_s,
+        "model_step_ms": 1000 * model_s / options.steps,
+        "last_loss": loss,
+    }
+
+
+def bench_inference(
+    options: ThroughputOptions, dtype: str, dataset: Any, device: torch.device
+) -> dict[str, Any]:
+    from lerobot.policies.utils import prepare_observation_for_inference
+
+    bundle = build_policy(options, dtype, dataset.meta)
+    policy, preprocessor, postprocessor = bundle.policy, bundle.preprocessor, bundle.postprocessor
+    policy.eval()
+    policy.reset()
+    preprocessor.reset()
+    postprocessor.reset()
+    # One frame as a robot delivers it: the centre camera H x W x 3 uint8 and the raw state.
+    item = dataset[0]
+    camera = bundle.config.camera_key
+    frame = {
+        camera: np.ascontiguousarray(item[camera].permute(1, 2, 0).numpy()),
+        STATE_KEY: item[STATE_KEY].numpy().copy(),
+    }
+    task = item.get("task", "")
+    times: list[float] = []
+    action = None
+    with torch.inference_mode():
+        for i in tqdm(
+            range(options.warmup + options.inference_calls), desc=f"inference {dtype}", unit="call"
+        ):
+            start = time.perf_counter()
+            # Rollout's order (lerobot.rollout.inference.sync); the postprocessor returns a CPU tensor.
+            observation = prepare_observation_for_inference(dict(frame), device, task, "")
+            action = postprocessor(policy.select_action(preprocessor(observation)))
+            _sync(device)
+            if i >= options.warmup:
+                times.append(time.perf_counter() - start)
+    assert action is not None and action.shape[0] == 1 and bool(torch.isfinite(action).all())
+    ms = 1000 * np.asarray(times)
+    return {
+        "calls": len(times),
+        "median_ms": float(np.median(ms)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "mean_ms": float(ms.mean()),
+        "min_ms": float(ms.min()),
+    }
+
+
+def _bench_getitem(dataset: Any, label: str, options: ThroughputOptions) -> dict[str, Any]:
+    rng = np.random.default_rng(options.seed)
+    indices = rng.integers(0, len(dataset), size=options.warmup + options.data_samples)
+    elapsed = 0.0
+    for i, index in enumerate(tqdm(indices, desc=f"data {label}: __getitem__", unit="sample")):
+        start = time.perf_counter()
+        dataset[int(index)]
+        if i >= options.warmup:
+            elapsed += time.perf_counter() - start
+    return {
+        "access": "getitem",
+        "num_workers": 0,
+        "samples": options.data_samples,
+        "seconds": elapsed,
+        "samples_per_s": options.data_samples / elapsed,
+    }
+
+
+def _bench_loader(
+    dataset: Any, label: str, num_workers: int, options: ThroughputOptions, device: torch.device
+) -> dict[str, Any]:
+    _warn_prefetch(f"data {label}, {num_workers} workers", num_workers, options.steps, options)
+    loader = make_loader(dataset, num_workers, options, device)
+    batches = _forever(loader)
+    elapsed, samples = 0.0, 0
+    try:
+        desc = f"data {label}: DataLoader, {num_workers} workers"
+        for i in tqdm(range(options.warmup + options.steps), desc=desc, unit="batch"):
+            start = time.perf_counter()
+            count = _batch_len(next(batches))
+            if i >= options.warmup:
+                elapsed += time.perf_counter() - start
+                samples += count
+    finally:
+        batches.close()
+        del loader
+    return {
+        "access": "dataloader",
+        "num_workers": num_workers,
+        "batch_size": options.batch_size,
+        "samples": samples,
+        "seconds": elapsed,
+        "samples_per_s": samples / elapsed,
+    }
+
+
+def bench_data(
+    options: ThroughputOptions, paths: dict[str, Path], problem: str | None, device: torch.device
+) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for storage in options.storages:
+        backends: tuple[str | None, ...] = options.backends if storage == "video" else (None,)
+        for backend in backends:
+            head = {"storage": storage, "video_backend": backend, "cameras": len(CAMERA_NAMES)}
+            if backend == "torchcodec" and problem is not None:
+                tqdm.write(TORCHCODEC_UNAVAILABLE)
+                rows.append({**head, "available": False, "error": problem})
+                continue
+            # The backend matters for video only; naming one spares LeRobot's default-backend probe.
+            dataset = open_dataset(paths[storage], backend or "pyav")
+            label = f"{storage}/{backend}" if backend else storage
+            rows.append({**head, "available": True, **_bench_getitem(dataset, label, options)})
+            for num_workers in options.workers:
+                result = _bench_loader(dataset, label, num_workers, options, device)
+                rows.append({**head, "available": True, **result})
+    return rows
+
+
+# --- run, report -----------------------------------------------------------------------------------
+
+
+def run(options: ThroughputOptions) -> dict[str, Any]:
+    """Measures the requested sections; returns the results that `main` prints and writes."""
+    if options.threads is not None:
+        torch.set_num_threads(options.threads)
+    device = torch.device(options.device)
+    results: dict[str, Any] = {
+        "machine": machine_facts(device),
+        "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(options).items()},
+    }
+    for key, value in results["machine"].items():
+        logger.info("%s: %s", key, value)
+    with quiet_libraries(), _dataset_root(options.root) as root:
+        storages = set()
+        if "train" in options.sections or "inference" in options.sections:
+            storages.add(options.train_storage)
+        if "data" in options.sections:
+            storages.update(options.storages)
+        paths = {s: prepare_dataset(root, s, options) for s in sorted(storages)}
+
+        problem = None
+        if "video" in paths:
+            problem = torchcodec_problem(paths["video"])
+            results["torchcodec"] = {"available": problem is None, "error": problem}
+            if problem is not None:
+                logger.info("%s: %s", TORCHCODEC_UNAVAILABLE, problem)
+
+        model_dataset = None
+        model_backend = None
+        if "train" in options.sections or "inference" in options.sections:
+            model_backend = _model_video_backend(options, problem)
+            model_dataset = _training_dataset(paths[options.train_storage], options, model_backend)
+            results["model"] = _model_facts(options, model_dataset.meta)
+
+        if "train" in options.sections:
+            results["train"] = {
+                dtype: bench_train(options, dtype, model_dataset, model_backend, device)
+                for dtype in options.dtypes
+            }
+        if "inference" in options.sections:
+            results["inference"] = {
+                dtype: bench_inference(options, dtype, model_dataset, device) for dtype in options.dtypes
+            }
+        if "data" in options.sections:
+            results["data"] = bench_data(options, paths, problem, device)
+    return results
+
+
+@contextmanager
+def _dataset_root(root: Path | None) -> Iterator[Path]:
+    if root is not None:
+        root.mkdir(parents=True, exist_ok=True)
+        yield root
+        return
+    with tempfile.TemporaryDirectory(prefix="cil_throughput_") as tmp:
+        yield Path(tmp)
+
+
+def _model_video_backend(options: ThroughputOptions, problem: str | None) -> str | None:
+    if options.train_storage != "video":
+        return None
+    if options.video_backend == "torchcodec" and problem is not None:
+        tqdm.write(f"{TORCHCODEC_UNAVAILABLE}; training and inference use pyav")
+        return "pyav"
+    if options.video_backend == "auto":
+        return "pyav" if problem is not None else "torchcodec"
+    return options.video_backend
+
+
+def _training_dataset(path: Path, options: ThroughputOptions, backend: str | None) -> Any:
+    """The dataset as lerobot-train's `make_dataset` opens it, delta timestamps from the policy's config."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.datasets import LeRobotDatasetMetadata, resolve_delta_timestamps
+
+    import lerobot_cil  # noqa: F401  (registers the CIL policy types)
+
+    meta = LeRobotDatasetMetadata(f"local/{path.name}", root=path)
+    config = PreTrainedConfig.get_choice_class(options.policy_type)(device=options.device)
+    return open_dataset(path, backend or "pyav", resolve_delta_timestamps(config, meta))
+
+
+def _model_facts(options: ThroughputOptions, meta: Any) -> dict[str, Any]:
+    bundle = build_policy(options, "float32", meta)
+    return {
+        "policy_type": options.policy_type,
+        "parameters": sum(p.numel() for p in bundle.policy.parameters()),
+        "image_size": list(bundle.config.image_size),
+        "cameras": list(meta.camera_keys),
+        "dataset_frames": meta.total_frames,
+        "dataset_episodes": meta.total_episodes,
+    }
+
+
+def _table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True)).rstrip()]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip() for row in rows]
+    return "\n".join(lines)
+
+
+def format_report(results: dict[str, Any]) -> str:
+    m = results["machine"]
+    device = m["device"] + (f" ({m['device_name']})" if "device_name" in m else "")
+    parts = [
+        "Machine",
+        f"  torch {m['torch']}, lerobot {m['lerobot']}, Python {m['python']}",
+        f"  CPU {m['cpu_model']}, {m['cpu_cores_available']} cores available, torch threads {m['torch_threads']}",
+        f"  CPU capability {m['cpu_capability']}, AMX-BF16 {_yes(m['amx_bf16'])}, "
+        f"AVX512-BF16 {_yes(m['avx512_bf16'])}",
+        f"  device {device}",
+    ]
+    if "torchcodec" in results and not results["torchcodec"]["available"]:
+        parts.append(f"  {TORCHCODEC_UNAVAILABLE}")
+    model = results.get("model")
+    if model is not None:
+        parts.append(
+            f"  model {model['policy_type']}, {model['parameters'] / 1e6:.2f} M parameters, "
+            f"input {model['image_size'][0]}x{model['image_size'][1]}; dataset {model['dataset_frames']} "
+            f"frames, {len(model['cameras'])} cameras"
+        )
+    if "train" in results:
+        first = next(iter(results["train"].values()))
+        storage = first["storage"] + (f"/{first['video_backend']}" if first["video_backend"] else "")
+        parts += [
+            "",
+            f"Training, batch {first['batch_size']}, {first['steps']} timed steps, {storage} frames, "
+            f"{first['num_workers']} DataLoader workers",
+            _table(
+                [
+                    "dtype",
+                    "full loop smp/s",
+                    "model step smp/s",
+                    "loop step ms",
+                    "model step ms",
+                    "data wait",
+                ],
+                [
+                    [
+                        dtype,
+                        f"{r['loop_samples_per_s']:.1f}",
+                        f"{r['model_samples_per_s']:.1f}",
+                        f"{r['loop_step_ms']:.0f}",
+                        f"{r['model_step_ms']:.0f}",
+                        f"{100 * r['data_share']:.0f} %",
+                    ]
+                    for dtype, r in results["train"].items()
+                ],
+            ),
+        ]
+    if "inference" in results:
+        first = next(iter(results["inference"].values()))
+        parts += [
+            "",
+            f"Batch-1 inference (observation -> preprocessor -> select_action -> postprocessor), "
+            f"{first['calls']} calls",
+            _table(
+                ["dtype", "median ms", "p90 ms", "mean ms", "min ms"],
+                [
+                    [
+                        dtype,
+                        f"{r['median_ms']:.2f}",
+                        f"{r['p90_ms']:.2f}",
+                        f"{r['mean_ms']:.2f}",
+                        f"{r['min_ms']:.2f}",
+                    ]
+                    for dtype, r in results["inference"].items()
+                ],
+            ),
+        ]
+    if "data" in results:
+        rows = []
+        for r in results["data"]:
+            backend = r["video_backend"] or "-"
+            if not r["available"]:
+                rows.append([r["storage"], backend, "unavailable", "-", "-"])
+                continue
+            access = "__getitem__" if r["access"] == "getitem" else f"DataLoader (batch {r['batch_size']})"
+            rows.append([r["storage"], backend, access, str(r["num_workers"]), f"{r['samples_per_s']:.1f}"])
+        parts += [
+            "",
+            f"Data pipeline, {len(CAMERA_NAMES)} cameras 88x200 per sample, uint8",
+            _table(["storage", "backend", "access", "workers", "samples/s"], rows),
+        ]
+    parts += ["", "Figures are only meaningful on an otherwise idle machine."]
+    return "\n".join(parts)
+
+
+def _yes(flag: bool) -> str:
+    return "yes" if flag else "no"
+
+
+def write_json(results: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=2) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    options = parse_args(argv)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    results = run(options)
+    print(format_report(results))
+    if options.output is not None:
+        write_json(results, options.output)
+        print(f"Results written to {options.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

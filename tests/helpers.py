@@ -1,0 +1,41 @@
+"""Building policies the way lerobot-train does: make_policy + make_pre_post_processors."""
+
+from typing import Any
+
+import torch
+
+# Faster to fit on tiny data than the paper's defaults, same network.
+FAST_FIT = dict(
+    optimizer_lr=1e-3, conv_dropout=0.0, fc_dropout=0.1, branch_dropout=0.0, use_augmentation=False
+)
+
+
+def build(config_cls: type, dataset, **overrides: Any):
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    config = config_cls(device="cpu", **overrides)
+    policy = make_policy(config, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
+    return policy, pre, post
+
+
+def batch_of(dataset, size: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    loader = torch.utils.data.DataLoader(dataset, batch_size=size, shuffle=True, generator=torch.Generator().manual_seed(seed))
+    batch = next(iter(loader))
+    return {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
+
+
+def fit(policy, pre, frames: dict[str, torch.Tensor], steps: int, batch_size: int = 32, seed: int = 0):
+    """Adam on random minibatches of an in-memory copy of the dataset."""
+    torch.manual_seed(seed)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=policy.config.optimizer_lr)
+    policy.train()
+    n = len(next(iter(frames.values())))
+    for _ in range(steps):
+        index = torch.randint(0, n, (batch_size,))
+        loss, _ = policy.forward(pre({k: v[index] for k, v in frames.items()}))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    policy.eval()
+    return policy
