@@ -19,7 +19,11 @@ def three_camera_dataset(tmp_path_factory) -> Path:
     """2 episodes x 20 frames, center/left/right as AV1 video: what the truck and simulator record."""
     root = tmp_path_factory.mktemp("datasets") / "three_cameras"
     write_command_following_dataset(
-        root, repo_id="local/three_cameras", episodes=2, frames_per_episode=20, cameras=("center", "left", "right")
+        root,
+        repo_id="local/three_cameras",
+        episodes=2,
+        frames_per_episode=20,
+        cameras=("center", "left", "right"),
     )
     return root
 

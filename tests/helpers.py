@@ -20,7 +20,9 @@ def build(config_cls: type, dataset, **overrides: Any):
 
 
 def batch_of(dataset, size: int, seed: int = 0) -> dict[str, torch.Tensor]:
-    loader = torch.utils.data.DataLoader(dataset, batch_size=size, shuffle=True, generator=torch.Generator().manual_seed(seed))
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=size, shuffle=True, generator=torch.Generator().manual_seed(seed)
+    )
     batch = next(iter(loader))
     return {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
 

@@ -46,7 +46,9 @@ def test_branched_policy_steers_the_way_the_command_says(frames):
 
 def test_non_conditional_policy_cannot_obey(frames):
     dataset, data = frames
-    policy, pre, post = build(CommandInputCILConfig, dataset, conditioning="none", dtype="bfloat16", **FAST_FIT)
+    policy, pre, post = build(
+        CommandInputCILConfig, dataset, conditioning="none", dtype="bfloat16", **FAST_FIT
+    )
     fit(policy, pre, data, steps=STEPS)
     steering = steering_by_command(policy, pre, post)
     # At an intersection it sees the same road whatever the command: it can only average.

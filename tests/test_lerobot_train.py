@@ -20,9 +20,19 @@ LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))
 def lerobot_train(*args: str, output_dir: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1"}
     result = subprocess.run(
-        [LEROBOT_TRAIN, f"--output_dir={output_dir}", "--policy.device=cpu", "--num_workers=0",
-         "--wandb.enable=false", "--log_freq=1", *args],
-        capture_output=True, text=True, env=env, timeout=300,
+        [
+            LEROBOT_TRAIN,
+            f"--output_dir={output_dir}",
+            "--policy.device=cpu",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            "--log_freq=1",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
     return result
@@ -42,8 +52,12 @@ def load_checkpoint(path: Path):
 def test_lerobot_train_leaves_a_loadable_checkpoint(three_camera_dataset, tmp_path, policy_type):
     out = tmp_path / "train"
     result = lerobot_train(
-        f"--policy.type={policy_type}", "--dataset.repo_id=local/three_cameras",
-        f"--dataset.root={three_camera_dataset}", "--steps=3", "--batch_size=4", "--save_freq=3",
+        f"--policy.type={policy_type}",
+        "--dataset.repo_id=local/three_cameras",
+        f"--dataset.root={three_camera_dataset}",
+        "--steps=3",
+        "--batch_size=4",
+        "--save_freq=3",
         output_dir=out,
     )
     assert "mse_steering.pos" in result.stdout + result.stderr  # the policy's own loss terms are logged
@@ -59,21 +73,33 @@ def test_lerobot_train_leaves_a_loadable_checkpoint(three_camera_dataset, tmp_pa
 def test_fine_tuning_with_policy_path(three_camera_dataset, tmp_path):
     first = tmp_path / "first"
     lerobot_train(
-        "--policy.type=cil_branched", "--policy.dtype=bfloat16", "--dataset.repo_id=local/three_cameras",
-        f"--dataset.root={three_camera_dataset}", "--steps=2", "--batch_size=4", "--save_freq=2",
+        "--policy.type=cil_branched",
+        "--policy.dtype=bfloat16",
+        "--dataset.repo_id=local/three_cameras",
+        f"--dataset.root={three_camera_dataset}",
+        "--steps=2",
+        "--batch_size=4",
+        "--save_freq=2",
         output_dir=first,
     )
     base = first / "checkpoints" / "last" / "pretrained_model"
     second = tmp_path / "second"
     lerobot_train(
-        f"--policy.path={base}", "--dataset.repo_id=local/three_cameras",
-        f"--dataset.root={three_camera_dataset}", "--steps=2", "--batch_size=4", "--save_freq=2",
+        f"--policy.path={base}",
+        "--dataset.repo_id=local/three_cameras",
+        f"--dataset.root={three_camera_dataset}",
+        "--steps=2",
+        "--batch_size=4",
+        "--save_freq=2",
         output_dir=second,
     )
     tuned, _, _ = load_checkpoint(second / "checkpoints" / "last" / "pretrained_model")
     original, _, _ = load_checkpoint(base)
     assert tuned.config.dtype == "bfloat16"
-    changed = [not torch.equal(a, b) for a, b in zip(tuned.state_dict().values(), original.state_dict().values())]
+    changed = [
+        not torch.equal(a, b)
+        for a, b in zip(tuned.state_dict().values(), original.state_dict().values(), strict=True)
+    ]
     assert any(changed), "fine-tuning left every weight as it was"
 
 
@@ -88,5 +114,7 @@ def test_save_pretrained_round_trip_with_processors(three_camera_dataset, tmp_pa
     assert loaded.speed_mean == policy.speed_mean and loaded.speed_std == policy.speed_std
     policy.eval()
     batch = batch_of(dataset, 3)
-    torch.testing.assert_close(post2(loaded.select_action(pre2(dict(batch)))), post(policy.select_action(pre(dict(batch)))))
+    torch.testing.assert_close(
+        post2(loaded.select_action(pre2(dict(batch)))), post(policy.select_action(pre(dict(batch))))
+    )
     shutil.rmtree(tmp_path)

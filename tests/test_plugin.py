@@ -32,21 +32,29 @@ def test_goal_conditional_baseline_reads_its_goal_columns(tmp_path):
     """The goal vector comes from named state columns, wherever they sit."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    features = contract_features(["center"], (88, 200), use_videos=False, extra_state=("heading.pos", "goal.x", "goal.y"))
-    dataset = LeRobotDataset.create("local/goal", fps=10, features=features, root=tmp_path / "goal", use_videos=False)
+    features = contract_features(
+        ["center"], (88, 200), use_videos=False, extra_state=("heading.pos", "goal.x", "goal.y")
+    )
+    dataset = LeRobotDataset.create(
+        "local/goal", fps=10, features=features, root=tmp_path / "goal", use_videos=False
+    )
     rng = np.random.default_rng(0)
     for _ in range(6):
-        dataset.add_frame({
-            "observation.images.center": rng.integers(0, 255, (88, 200, 3), dtype=np.uint8),
-            "observation.state": rng.normal(size=5).astype(np.float32),
-            "action": rng.uniform(-1, 1, 2).astype(np.float32),
-            "task": "drive",
-        })
+        dataset.add_frame(
+            {
+                "observation.images.center": rng.integers(0, 255, (88, 200, 3), dtype=np.uint8),
+                "observation.state": rng.normal(size=5).astype(np.float32),
+                "action": rng.uniform(-1, 1, 2).astype(np.float32),
+                "task": "drive",
+            }
+        )
     dataset.save_episode()
     dataset.finalize()
     from lerobot_cil.policies import CommandInputCILConfig
 
-    policy, pre, post = build(CommandInputCILConfig, dataset, conditioning="goal", goal_columns=("goal.x", "goal.y"))
+    policy, pre, post = build(
+        CommandInputCILConfig, dataset, conditioning="goal", goal_columns=("goal.x", "goal.y")
+    )
     assert policy.network.condition[0].in_features == 2
     observations, _ = env_observations(FOLLOW, count=2)
     observations["observation.state"] = torch.tensor([[1.0, 0.0, 9.0, 2.0, 3.0], [4.0, 1.0, 9.0, 5.0, 6.0]])
