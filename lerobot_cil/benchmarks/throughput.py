@@ -147,7 +147,12 @@ def build_parser() -> argparse.ArgumentParser:
     add("--dtypes", type=_words, default=defaults.dtypes, help="comma list of float32,bfloat16")
     add("--batch_size", type=int, default=defaults.batch_size)
     add("--steps", type=int, default=defaults.steps, help="timed training steps / DataLoader batches")
-    add("--warmup", type=int, default=defaults.warmup, help="untimed steps, batches or calls first")
+    add(
+        "--warmup",
+        type=int,
+        default=defaults.warmup,
+        help="untimed steps, batches or calls first (they also absorb DataLoader worker start-up)",
+    )
     add("--num_workers", type=int, default=defaults.num_workers, help="workers of the training DataLoader")
     add("--prefetch_factor", type=int, default=defaults.prefetch_factor)
     add("--mp_context", default=defaults.mp_context, choices=("spawn", "fork", "forkserver"))
@@ -259,7 +264,7 @@ def prepare_dataset(root: Path, storage: str, options: ThroughputOptions) -> Pat
         return path
     per_episode = math.ceil(options.frames / options.episodes)
     logger.info(
-        "Writing a %s dataset: %d episodes x %d frames, cameras %s, at %s",
+        "Writing the %s dataset: %d episodes x %d frames, cameras %s, at %s",
         storage,
         options.episodes,
         per_episode,
@@ -346,8 +351,8 @@ def _warn_prefetch(what: str, num_workers: int, timed: int, options: ThroughputO
     buffered = num_workers * options.prefetch_factor
     if num_workers > 0 and timed < 2 * buffered:
         logger.warning(
-            "%s: %d timed batches against %d that the workers can prefetch during warmup; "
-            "the figure leans towards the model's speed. Use --steps of %d or more for a steady state.",
+            "%s: %d timed batches against %d that the workers can prefetch during warmup, so the "
+            "figure may flatter the data pipeline; use --steps of %d or more for a steady state.",
             what,
             timed,
             buffered,
@@ -578,7 +583,6 @@ def bench_data(
         for backend in backends:
             head = {"storage": storage, "video_backend": backend, "cameras": len(CAMERA_NAMES)}
             if backend == "torchcodec" and problem is not None:
-                tqdm.write(TORCHCODEC_UNAVAILABLE)
                 rows.append({**head, "available": False, "error": problem})
                 continue
             # The backend matters for video only; naming one spares LeRobot's default-backend probe.
@@ -618,7 +622,7 @@ def run(options: ThroughputOptions) -> dict[str, Any]:
             problem = torchcodec_problem(paths["video"])
             results["torchcodec"] = {"available": problem is None, "error": problem}
             if problem is not None:
-                logger.info("%s: %s", TORCHCODEC_UNAVAILABLE, problem)
+                logger.warning("%s; it said: %s", TORCHCODEC_UNAVAILABLE, problem)
 
         model_dataset = None
         model_backend = None
@@ -655,7 +659,7 @@ def _model_video_backend(options: ThroughputOptions, problem: str | None) -> str
     if options.train_storage != "video":
         return None
     if options.video_backend == "torchcodec" and problem is not None:
-        tqdm.write(f"{TORCHCODEC_UNAVAILABLE}; training and inference use pyav")
+        logger.warning("%s; training and inference use pyav", TORCHCODEC_UNAVAILABLE)
         return "pyav"
     if options.video_backend == "auto":
         return "pyav" if problem is not None else "torchcodec"
@@ -790,11 +794,30 @@ def write_json(results: dict[str, Any], path: Path) -> None:
     path.write_text(json.dumps(results, indent=2) + "\n")
 
 
+@contextmanager
+def _progress_logs() -> Iterator[None]:
+    """Shows this module's INFO lines (progress) on stderr while the benchmark runs.
+
+    Importing LeRobot installs a root handler at WARNING, which would drop them.
+    """
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    old_level, old_propagate = logger.level, logger.propagate
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+        logger.propagate = old_propagate
+
+
 def main(argv: list[str] | None = None) -> int:
     options = parse_args(argv)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    results = run(options)
+    with _progress_logs():
+        results = run(options)
     print(format_report(results))
     if options.output is not None:
         write_json(results, options.output)

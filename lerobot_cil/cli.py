@@ -1,0 +1,41 @@
+"""`lerobot-cil <subcommand> [--key=value ...]`: the project's tools in one console script.
+
+Each subcommand lives in its own module and is imported only when asked for, so that
+`lerobot-cil --help` stays fast and hardware libraries load only where they are used.
+"""
+
+import importlib
+import sys
+
+# subcommand -> (module with a `main(argv) -> int`, one-line description)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("lerobot_cil.demo", "generate data, train with lerobot-train, show the policy obeying commands"),
+    "throughput": (
+        "lerobot_cil.benchmarks.throughput",
+        "measure training samples/s, inference latency, data loading",
+    ),
+}
+
+
+def usage() -> str:
+    lines = ["usage: lerobot-cil <subcommand> [--key=value ...]", "", "subcommands:"]
+    lines += [f"  {name:<12} {description}" for name, (_, description) in SUBCOMMANDS.items()]
+    lines += ["", "Run `lerobot-cil <subcommand> --help` for its options."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in SUBCOMMANDS:
+        print(f"lerobot-cil: unknown subcommand '{name}'\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(SUBCOMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""Smoke test of the throughput benchmark (lerobot_cil/benchmarks/throughput.py).
+
+Tiny sizes, every section: the run must finish and report positive, finite figures. Nothing here
+checks a timing against a threshold; speeds depend on the machine and on whatever else runs on it.
+"""
+
+import json
+import math
+
+import pytest
+import torch
+
+from lerobot_cil.benchmarks import throughput
+
+
+def _positive_finite(value: object) -> bool:
+    return (
+        isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+    )
+
+
+@pytest.fixture
+def restore_torch_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_tiny_run_reports_every_section(tmp_path, restore_torch_threads, capsys):
+    output = tmp_path / "throughput.json"
+    code = throughput.main(
+        [
+            "--sections=train,inference,data",
+            "--batch_size=4",
+            "--steps=2",
+            "--warmup=1",
+            "--frames=16",
+            "--episodes=2",
+            "--num_workers=0",
+            "--inference_calls=3",
+            "--data_samples=4",
+            "--workers=0,1",  # one spawned worker: the path lerobot-train takes, worker_init_fn included
+            "--threads=1",
+            f"--root={tmp_path / 'datasets'}",
+            f"--output={output}",
+        ]
+    )
+    assert code == 0
+    results = json.loads(output.read_text())
+    report = capsys.readouterr().out
+    assert "Training" in report and "Batch-1 inference" in report and "Data pipeline" in report
+
+    machine = results["machine"]
+    assert machine["torch"] == torch.__version__
+    assert machine["torch_threads"] == 1
+    assert machine["device"] == "cpu"
+    assert isinstance(machine["amx_bf16"], bool) and machine["cpu_capability"]
+    assert results["model"]["parameters"] > 1_000_000  # the paper's network, not a stand-in
+
+    assert set(results["train"]) == {"float32", "bfloat16"}
+    for dtype, figures in results["train"].items():
+        for key in ("loop_samples_per_s", "model_samples_per_s", "loop_step_ms", "model_step_ms"):
+            assert _positive_finite(figures[key]), (dtype, key, figures[key])
+        assert math.isfinite(figures["last_loss"])
+        assert 0 <= figures["data_share"] <= 1
+
+    assert set(results["inference"]) == {"float32", "bfloat16"}
+    for dtype, figures in results["inference"].items():
+        assert figures["calls"] == 3
+        for key in ("median_ms", "p90_ms", "mean_ms", "min_ms"):
+            assert _positive_finite(figures[key]), (dtype, key, figures[key])
+
+    rows = results["data"]
+    measured = {
+        (r["storage"], r["video_backend"], r["access"], r["num_workers"]) for r in rows if r["available"]
+    }
+    for storage, backend in (("video", "pyav"), ("image", None)):
+        assert (storage, backend, "getitem", 0) in measured
+        assert (storage, backend, "dataloader", 0) in measured
+        assert (storage, backend, "dataloader", 1) in measured
+    for row in rows:
+        if row["available"]:
+            assert _positive_finite(row["samples_per_s"]), row
+        else:  # only torchcodec may be missing (no system FFmpeg), and then it says why
+            assert row["video_backend"] == "torchcodec" and row["error"]
+            assert throughput.TORCHCODEC_UNAVAILABLE in report
+    assert results["torchcodec"]["available"] == any(
+        r["video_backend"] == "torchcodec" and r["available"] for r in rows
+    )
