@@ -19,7 +19,12 @@ import numpy as np
 import torch
 
 from lerobot_cil.contract import COMMAND_NAMES
-from lerobot_cil.synthetic import expert_action, frame_dict, random_scenes, write_command_following_dataset
+from lerobot_cil.synthetic import (
+    expert_action,
+    observation_batch,
+    random_scenes,
+    write_command_following_dataset,
+)
 
 REPO_ID = "local/cil_synthetic"
 MODELS = {
@@ -71,15 +76,8 @@ def evaluate(checkpoint: Path, frames_per_command: int, seed: int) -> dict[str, 
     rng = np.random.default_rng(seed)
     for command, name in enumerate(COMMAND_NAMES):
         scenes = random_scenes(rng, frames_per_command, command=command)
-        frames = [frame_dict(s, ("center",), 88, 200) for s in scenes]
-        batch = {
-            "observation.images.center": torch.stack(
-                [torch.from_numpy(f["observation.images.center"]).permute(2, 0, 1) for f in frames]
-            ),
-            "observation.state": torch.stack([torch.from_numpy(f["observation.state"]) for f in frames]),
-        }
         with torch.inference_mode():
-            action = post(policy.select_action(pre(batch)))
+            action = post(policy.select_action(pre(observation_batch(scenes))))
         expert = torch.tensor([expert_action(s) for s in scenes])
         results[name] = {
             "predicted_steering": float(action[:, 0].mean()),

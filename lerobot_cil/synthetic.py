@@ -115,6 +115,17 @@ def frame_dict(scene: Scene, cameras: tuple[str, ...], height: int, width: int) 
     return frame
 
 
+def observation_batch(scenes: list[Scene], height: int = 88, width: int = 200) -> dict:
+    """Centre frames and state of `scenes` as a batch, the way an env hands them to a policy."""
+    import torch
+
+    frames = [frame_dict(s, ("center",), height, width) for s in scenes]
+    key = image_key("center")
+    images = torch.stack([torch.from_numpy(f[key]).permute(2, 0, 1) for f in frames])
+    state = torch.stack([torch.from_numpy(f[STATE_KEY]) for f in frames])
+    return {key: images.float() / 255.0, STATE_KEY: state}
+
+
 def write_command_following_dataset(
     root: str | Path,
     repo_id: str = "local/cil_synthetic",

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_cil.synthetic import frame_dict, random_scenes, write_command_following_dataset
+from lerobot_cil.synthetic import observation_batch, random_scenes, write_command_following_dataset
 
 # torchcodec cannot load without the system FFmpeg; LeRobot then falls back to PyAV with a long
 # warning on every dataset. The fallback is what these tests exercise.
@@ -47,7 +47,4 @@ def load(root: Path, repo_id: str):
 def env_observations(command: int, count: int, seed: int = 123) -> tuple[dict[str, torch.Tensor], list]:
     """A batch of held-out frames as an env would hand them over (float images, float state)."""
     scenes = random_scenes(np.random.default_rng(seed), count, command=command)
-    frames = [frame_dict(s, ("center",), 88, 200) for s in scenes]
-    images = torch.stack([torch.from_numpy(f["observation.images.center"]).permute(2, 0, 1) for f in frames])
-    state = torch.stack([torch.from_numpy(f["observation.state"]) for f in frames])
-    return {"observation.images.center": images.float() / 255.0, "observation.state": state}, scenes
+    return observation_batch(scenes), scenes
