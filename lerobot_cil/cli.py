@@ -14,6 +14,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.benchmarks.throughput",
         "measure training samples/s, inference latency, data loading",
     ),
+    "convert-corl2017": (
+        "lerobot_cil.convert.corl2017",
+        "convert the CARLA CoRL2017 HDF5 files into a CIL dataset",
+    ),
+    "convert-carla100": (
+        "lerobot_cil.convert.carla100",
+        "convert CARLA100 / COiLTRAiNE episodes into a CIL dataset",
+    ),
 }
 
 
