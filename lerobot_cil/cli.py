@@ -25,6 +25,20 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def bool_flag(value: str) -> bool:
+    """`--flag`, `--flag=true` and `--flag=false` alike, as in LeRobot's own CLIs."""
+    lowered = value.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"expected true or false, got {value!r}")
+
+
+def add_bool_flag(parser, name: str, help: str) -> None:
+    parser.add_argument(name, type=bool_flag, nargs="?", const=True, default=False, help=help)
+
+
 def usage() -> str:
     lines = ["usage: lerobot-cil <subcommand> [--key=value ...]", "", "subcommands:"]
     lines += [f"  {name:<12} {description}" for name, (_, description) in SUBCOMMANDS.items()]

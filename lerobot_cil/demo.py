@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lerobot_cil.cli import add_bool_flag
 from lerobot_cil.contract import COMMAND_NAMES
 from lerobot_cil.synthetic import (
     expert_action,
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--models", default="branched,non_conditional", help="comma-separated: " + ",".join(MODELS)
     )
-    parser.add_argument("--retrain", action="store_true", help="train again even if checkpoints exist")
+    add_bool_flag(parser, "--retrain", "train again even if checkpoints exist")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     models = [m for m in args.models.split(",") if m]

@@ -125,7 +125,7 @@ def test_corl2017_refuses_existing_output_and_resumes_without_loss(corl_src, tmp
     monkeypatch.setattr(corl2017, "read_file", real_read)
     assert main(args) == 2
     assert "already exists" in capsys.readouterr().out
-    assert main([*args, "--resume"]) == 0
+    assert main([*args, "--resume=true"]) == 0
     dataset = load(root, "local/corl")
     times = np.stack(dataset.hf_dataset["carla.targets"])[:, 20]
     assert dataset.meta.total_frames == 4 * ROWS

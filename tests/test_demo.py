@@ -31,3 +31,15 @@ def test_demo_generates_trains_and_reports(tmp_path, capsys):
 def test_cli_rejects_unknown_subcommands(capsys):
     assert main(["fly"]) == 2
     assert "unknown subcommand 'fly'" in capsys.readouterr().err
+
+
+def test_boolean_flags_take_lerobot_spellings():
+    from lerobot_cil.cli import bool_flag
+
+    assert bool_flag("true") and bool_flag("1") and not bool_flag("False")
+    try:
+        bool_flag("maybe")
+    except ValueError as e:
+        assert "true or false" in str(e)
+    else:
+        raise AssertionError("bool_flag accepted 'maybe'")

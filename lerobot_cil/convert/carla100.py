@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_cil.cli import add_bool_flag
 from lerobot_cil.contract import ACTION_KEY, STATE_KEY, image_key
 from lerobot_cil.convert.common import (
     ConversionError,
@@ -192,8 +193,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default="center,left,right", help="comma-separated, must include center")
     p.add_argument("--fps", type=int, default=10, help="the data collector's frame rate")
     p.add_argument("--max_episode_frames", type=int, default=3000)
-    p.add_argument("--resume", action="store_true", help="continue a conversion that stopped")
-    p.add_argument("--image_storage", action="store_true", help="store PNG frames instead of video")
+    add_bool_flag(p, "--resume", "continue a conversion that stopped")
+    add_bool_flag(p, "--image_storage", "store PNG frames instead of video")
     return p
 
 

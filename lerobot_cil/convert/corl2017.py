@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_cil.cli import add_bool_flag
 from lerobot_cil.contract import ACTION_KEY, STATE_KEY, image_key
 from lerobot_cil.convert.common import (
     ConversionError,
@@ -202,8 +203,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max_gap_ms", type=float, default=500.0)
     p.add_argument("--max_jump_cm", type=float, default=500.0)
     p.add_argument("--max_episode_frames", type=int, default=3000)
-    p.add_argument("--resume", action="store_true", help="continue a conversion that stopped")
-    p.add_argument("--image_storage", action="store_true", help="store PNG frames instead of video")
+    add_bool_flag(p, "--resume", "continue a conversion that stopped")
+    add_bool_flag(p, "--image_storage", "store PNG frames instead of video")
     return p
 
 
