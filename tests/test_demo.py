@@ -3,6 +3,8 @@
 import json
 import math
 
+import pytest
+
 from lerobot_cil.cli import main
 from lerobot_cil.contract import COMMAND_NAMES
 
@@ -37,9 +39,5 @@ def test_boolean_flags_take_lerobot_spellings():
     from lerobot_cil.cli import bool_flag
 
     assert bool_flag("true") and bool_flag("1") and not bool_flag("False")
-    try:
+    with pytest.raises(ValueError, match="true or false"):
         bool_flag("maybe")
-    except ValueError as e:
-        assert "true or false" in str(e)
-    else:
-        raise AssertionError("bool_flag accepted 'maybe'")
