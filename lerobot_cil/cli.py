@@ -22,6 +22,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.convert.carla100",
         "convert CARLA100 / COiLTRAiNE episodes into a CIL dataset",
     ),
+    "fake-autopilot": (
+        "lerobot_cil.truck.fake_autopilot",
+        "a simulated ArduPilot Rover on MAVLink/UDP, for the truck without a truck",
+    ),
+    "frame-server": (
+        "lerobot_cil.truck.frame_server",
+        "serve video files or a test pattern as LeRobot zmq cameras",
+    ),
 }
 
 

@@ -21,7 +21,11 @@ def test_lerobot_plugin_discovery_registers_every_type():
         "assert 'lerobot_policy_cil' in sys.modules, 'plugin not discovered'\n"
         "known = PreTrainedConfig.get_known_choices()\n"
         "assert {'cil_branched', 'cil_command_input'} <= set(known), known\n"
-        "heavy = [m for m in ('cv2', 'pymavlink', 'panda3d') if m in sys.modules]\n"
+        "from lerobot.robots import RobotConfig\n"
+        "from lerobot.teleoperators import TeleoperatorConfig\n"
+        "assert 'traxxas' in RobotConfig.get_known_choices()\n"
+        "assert 'traxxas_rc' in TeleoperatorConfig.get_known_choices()\n"
+        "heavy = [m for m in ('cv2', 'pymavlink', 'panda3d', 'zmq') if m in sys.modules]\n"
         "assert not heavy, heavy\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

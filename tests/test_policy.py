@@ -103,6 +103,15 @@ def test_invalid_command_is_refused(branched):
             pre(dict(observations))
 
 
+def test_state_with_other_columns_is_refused(branched):
+    """A 4-column truck state fed to a policy trained on 2 columns must not be read as 2 rows."""
+    _, pre, _ = branched
+    observations, _ = env_observations(LEFT, count=1)
+    observations["observation.state"] = torch.tensor([[3.0, 1.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match=r"trained on the 2 columns \['speed\.vel', 'command\.pos'\]"):
+        pre(observations)
+
+
 def test_wrong_image_size_is_a_clear_error(branched):
     _, pre, _ = branched
     observations, _ = env_observations(LEFT, count=1)

@@ -43,10 +43,11 @@ class CILCommandStep(ObservationProcessorStep):
             raise KeyError(f"'{STATE_KEY}' (with the column '{self.command_column}') is missing")
         state = torch.as_tensor(observation[STATE_KEY])
         width = len(self.state_names)
-        if state.numel() % width != 0:
+        if state.dim() == 0 or state.shape[-1] != width:
             raise ValueError(
-                f"'{STATE_KEY}' holds {tuple(state.shape)} values, not rows of the {width} columns "
-                f"{self.state_names} the policy was trained on"
+                f"'{STATE_KEY}' has shape {tuple(state.shape)}, but the policy was trained on the {width} "
+                f"columns {self.state_names}: the robot or env must deliver the same state columns "
+                "(for the truck, e.g. --robot.diagnostics_in_state=false matches a 2-column dataset)"
             )
         # Batched (B, D), single (D,), or (1, D) after AddBatchDimension: always rows of D columns.
         command = state.reshape(-1, width)[:, self.state_names.index(self.command_column)].double()

@@ -1,0 +1,145 @@
+"""Configuration of `--robot.type=traxxas`: a Traxxas Maxx with a Pixhawk (ArduPilot Rover) and
+three webcams, driven from a companion computer over MAVLink.
+
+Light on purpose: importing this module registers the type and imports neither pymavlink nor cv2.
+"""
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from lerobot.cameras.configs import CameraConfig
+from lerobot.robots.config import RobotConfig
+
+from lerobot_cil.contract import CAMERA_NAMES, LEFT, RIGHT, STRAIGHT
+from lerobot_cil.noise import TriangularNoiseConfig
+from lerobot_cil.truck.pwm import ChannelCalibration
+
+
+def default_cameras() -> dict[str, CameraConfig]:
+    """The three webcams under the stable names the udev rules in hardware/ give them."""
+    # Imported here: the opencv camera package imports cv2, which registration must not.
+    from lerobot.cameras.opencv.configuration_opencv import OpenCVCameraConfig
+
+    return {
+        name: OpenCVCameraConfig(
+            index_or_path=f"/dev/cam_{name}", fps=30, width=640, height=480, fourcc="MJPG"
+        )
+        for name in CAMERA_NAMES
+    }
+
+
+@dataclass
+class TraxxasChannels:
+    """1-based RC channels. See hardware/ardupilot/rover.param and hardware/README.md.
+
+    The transmitter mixes each stick onto two channels: the one ArduPilot drives from
+    (`steering`/`throttle`, RCMAP_ROLL/RCMAP_THROTTLE), which the companion overrides, and a copy
+    (`stick_steering`/`stick_throttle`) that nobody overrides. While overriding, ArduPilot reports
+    the override on the first, so the driver is read from the copy; once the companion releases,
+    the first falls back to the stick and the driver has direct control.
+    """
+
+    steering: int = 1
+    throttle: int = 3
+    stick_steering: int = 2
+    stick_throttle: int = 4
+    command_switch: int = 5  # 3-position switch
+    follow_switch: int | None = 6  # 2-position switch: high = `follow`, whatever the command switch says
+
+    def overridden(self) -> tuple[int, int]:
+        return (self.steering, self.throttle)
+
+    def validate(self) -> None:
+        named = {
+            "steering": self.steering,
+            "throttle": self.throttle,
+            "stick_steering": self.stick_steering,
+            "stick_throttle": self.stick_throttle,
+            "command_switch": self.command_switch,
+        }
+        if self.follow_switch is not None:
+            named["follow_switch"] = self.follow_switch
+        for key, channel in named.items():
+            if not 1 <= channel <= 18:
+                raise ValueError(f"channels.{key}={channel}: RC channels are 1..18")
+        if len(set(named.values())) != len(named):
+            raise ValueError(f"each RC channel can have one job only, got {named}")
+
+
+@RobotConfig.register_subclass("traxxas")
+@dataclass
+class TraxxasRobotConfig(RobotConfig):
+    # MAVLink endpoint: a serial device (/dev/ttyTHS1, /dev/ttyACM0, ...) at `baud`, or a pymavlink
+    # URL: udpin:HOST:PORT (listen), udpout:HOST:PORT (send to), tcp:HOST:PORT.
+    mavlink_url: str = "/dev/ttyTHS1"
+    baud: int = 921600
+    system_id: int = 255  # must equal the autopilot's SYSID_MYGCS, or it ignores our overrides
+    component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+    target_system: int = 1  # the autopilot's SYSID_THISMAV
+    target_component: int = 1
+
+    cameras: dict[str, CameraConfig] = field(default_factory=default_cameras)
+    camera_max_age_ms: int = 500  # a frame older than this means the camera stopped delivering
+
+    channels: TraxxasChannels = field(default_factory=TraxxasChannels)
+    # Pulses the truck receives: steering full left/straight/full right, throttle full
+    # reverse/neutral/full forward. `reversed` flips a channel.
+    steering_pwm: ChannelCalibration = field(default_factory=ChannelCalibration)
+    throttle_pwm: ChannelCalibration = field(default_factory=ChannelCalibration)
+    # The transmitter's sticks as they arrive on the stick channels (takeover detection).
+    stick_steering_pwm: ChannelCalibration = field(default_factory=ChannelCalibration)
+    stick_throttle_pwm: ChannelCalibration = field(default_factory=ChannelCalibration)
+    # Command switch position (low, middle, high) -> command index (0 follow, 1 left, 2 straight, 3 right).
+    command_positions: list[int] = field(default_factory=lambda: [LEFT, STRAIGHT, RIGHT])
+
+    throttle_limit: float = 0.5  # |throttle| sent is at most this (a 1/5 truck is fast)
+    control_rate_hz: float = 50.0  # RC_CHANNELS_OVERRIDE re-send rate
+    watchdog_s: float = 0.5  # no new action for this long -> neutral, then release
+    safe_neutral_s: float = 0.25  # how long neutral is held before the overrides are released
+    vehicle_timeout_s: float = 2.0  # no HEARTBEAT from the autopilot for this long -> safe state
+    connect_timeout_s: float = 10.0
+    telemetry_rate_hz: float = 25.0  # requested RC_CHANNELS / SERVO_OUTPUT_RAW / VFR_HUD rate
+
+    # Mode set on connect (ArduPilot Rover mode name; None leaves it). MANUAL passes the
+    # (overridden) RC inputs straight to the outputs.
+    mode: str | None = "MANUAL"
+    arm_on_connect: bool = False  # by default the driver arms from the transmitter
+    disarm_on_disconnect: bool = False
+
+    # Triangular steering noise added to what the truck receives (recording only): fraction 0 is off.
+    noise: TriangularNoiseConfig = field(default_factory=lambda: TriangularNoiseConfig(fraction=0.0))
+    noise_seed: int | None = None
+
+    # Driver takeover: "auto" watches the sticks unless a `traxxas_rc` teleoperator on the same
+    # link is driving (recording, teleoperation); "always"/"never" force it. (Not on/off: the CLI
+    # reads those as YAML booleans.)
+    takeover_detection: Literal["auto", "always", "never"] = "auto"
+    takeover_threshold: float = 0.25  # |stick| beyond this, in [-1, 1] units...
+    takeover_hold_s: float = 0.1  # ...for this long is a takeover (one glitchy frame is not)
+    reengage_after_s: float = 2.0  # sticks centred this long -> policy re-engaged; <= 0: never
+
+    # Per-frame diagnostics as further `observation.state` columns (`steering_noise.pos`,
+    # `takeover.pos`). Keep the same value for recording and deployment: the state's columns
+    # must match the policy's.
+    diagnostics_in_state: bool = True
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.channels.validate()
+        if len(self.command_positions) != 3 or not all(0 <= c <= 3 for c in self.command_positions):
+            raise ValueError(
+                f"command_positions maps the 3 switch positions to command indices 0..3, got {self.command_positions}"
+            )
+        if not 0.0 < self.throttle_limit <= 1.0:
+            raise ValueError(f"throttle_limit must be in (0, 1], got {self.throttle_limit}")
+        if not 1.0 <= self.control_rate_hz <= 200.0:
+            raise ValueError(f"control_rate_hz must be in [1, 200], got {self.control_rate_hz}")
+        if self.watchdog_s <= 2.0 / self.control_rate_hz:
+            raise ValueError(
+                f"watchdog_s={self.watchdog_s} must exceed two control periods ({2.0 / self.control_rate_hz:.3f} s)"
+            )
+        for name in ("safe_neutral_s", "vehicle_timeout_s", "connect_timeout_s", "takeover_hold_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.takeover_threshold < 1.0:
+            raise ValueError(f"takeover_threshold must be in (0, 1), got {self.takeover_threshold}")

@@ -1,0 +1,90 @@
+"""PWM calibration: normalized steering/throttle in [-1, 1] <-> RC pulse widths in microseconds.
+
+A channel has a low end, a centre and a high end (steering: full left, straight, full right;
+throttle: full reverse/brake, neutral, full forward). The two halves are scaled separately
+because real servos and ESCs are rarely symmetric around their centre.
+"""
+
+import math
+from dataclasses import dataclass
+
+# RC_CHANNELS / RC_CHANNELS_OVERRIDE special values (MAVLink common.xml, ArduPilot GCS_Common.cpp).
+RELEASE_LOW = 0  # channels 1-8: release to the radio; channels 9-18: "ignore"
+IGNORE = 65535  # UINT16_MAX: channels 1-8 "ignore this field"; RC_CHANNELS: "unused channel"
+RELEASE_HIGH = 65534  # UINT16_MAX - 1: channels 9-18 "release to the radio" (MAVLink 2 only)
+NUM_OVERRIDE_CHANNELS = 18
+PWM_MIN_VALID = 800  # anything outside this range is not a pulse from a working receiver
+PWM_MAX_VALID = 2200
+
+
+@dataclass
+class ChannelCalibration:
+    """low/centre/high pulse widths in microseconds; `reversed` swaps the ends."""
+
+    low: int = 1000
+    centre: int = 1500
+    high: int = 2000
+    reversed: bool = False
+
+    def __post_init__(self) -> None:
+        if not PWM_MIN_VALID <= self.low < self.centre < self.high <= PWM_MAX_VALID:
+            raise ValueError(
+                f"PWM calibration needs {PWM_MIN_VALID} <= low < centre < high <= {PWM_MAX_VALID}, "
+                f"got low={self.low} centre={self.centre} high={self.high}"
+            )
+
+    def to_pwm(self, value: float) -> int:
+        """[-1, 1] -> microseconds; out-of-range values are clamped, non-finite ones refused."""
+        if not math.isfinite(value):
+            raise ValueError(f"cannot convert non-finite value {value} to PWM")
+        value = max(-1.0, min(1.0, float(value)))
+        if self.reversed:
+            value = -value
+        if value >= 0.0:
+            return round(self.centre + value * (self.high - self.centre))
+        return round(self.centre + value * (self.centre - self.low))
+
+    def from_pwm(self, pwm: int) -> float:
+        """Microseconds -> [-1, 1], clamped (sticks often travel a little past their calibration)."""
+        if pwm >= self.centre:
+            value = (pwm - self.centre) / (self.high - self.centre)
+        else:
+            value = (pwm - self.centre) / (self.centre - self.low)
+        value = max(-1.0, min(1.0, value))
+        return -value if self.reversed else value
+
+
+def is_valid_pulse(pwm: int | None) -> bool:
+    """False for 0 / UINT16_MAX (channel not present) and pulses no receiver produces."""
+    return pwm is not None and PWM_MIN_VALID <= pwm <= PWM_MAX_VALID
+
+
+def switch_position(pwm: int, positions: int = 3) -> int:
+    """Index of a switch position from its pulse: 3-position <1300 / 1300-1700 / >1700 µs, as
+    ArduPilot's RC_Channel reads aux switches; 2-position below/above 1500 µs."""
+    if positions == 2:
+        return 0 if pwm < 1500 else 1
+    if positions == 3:
+        if pwm < 1300:
+            return 0
+        return 1 if pwm <= 1700 else 2
+    raise ValueError(f"switches have 2 or 3 positions, got {positions}")
+
+
+def override_values(channels: dict[int, int | None]) -> list[int]:
+    """The 18 chanN_raw fields of RC_CHANNELS_OVERRIDE.
+
+    `channels` maps 1-based channel -> pulse to override with, or None to release that channel.
+    Channels not named are left alone ("ignore"), whose encoding differs on 1-8 and 9-18.
+    """
+    values = [IGNORE] * 8 + [RELEASE_LOW] * (NUM_OVERRIDE_CHANNELS - 8)
+    for channel, pwm in channels.items():
+        if not 1 <= channel <= NUM_OVERRIDE_CHANNELS:
+            raise ValueError(f"RC channel {channel} is not in 1..{NUM_OVERRIDE_CHANNELS}")
+        if pwm is None:
+            values[channel - 1] = RELEASE_LOW if channel <= 8 else RELEASE_HIGH
+        else:
+            if not is_valid_pulse(pwm):
+                raise ValueError(f"refusing to override channel {channel} with {pwm} µs")
+            values[channel - 1] = int(pwm)
+    return values

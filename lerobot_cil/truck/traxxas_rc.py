@@ -1,0 +1,109 @@
+"""`TraxxasRC`: the driver's sticks as LeRobot actions (`steering.pos`, `throttle.pos`).
+
+It reads RC_CHANNELS through the robot's MAVLink link when both use the same endpoint (one
+process, one serial port), and tells the link that a human drives through the companion, which
+switches the robot's takeover detection off (the sticks move by design while recording).
+"""
+
+import logging
+import time
+from typing import Any
+
+from lerobot.teleoperators.teleoperator import Teleoperator
+from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
+
+from lerobot_cil.contract import STEERING_COLUMN, THROTTLE_COLUMN
+from lerobot_cil.truck.config_traxxas_rc import TraxxasRCConfig
+from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
+from lerobot_cil.truck.pwm import is_valid_pulse
+
+logger = logging.getLogger(__name__)
+
+
+class TraxxasRC(Teleoperator):
+    config_class = TraxxasRCConfig
+    name = "traxxas_rc"
+
+    def __init__(self, config: TraxxasRCConfig):
+        super().__init__(config)
+        self.config = config
+        self._link: MavlinkLink | None = None
+        self._stale_warned = False
+
+    @property
+    def action_features(self) -> dict[str, type]:
+        return dict.fromkeys((STEERING_COLUMN, THROTTLE_COLUMN), float)
+
+    @property
+    def feedback_features(self) -> dict[str, type]:
+        return {}
+
+    @property
+    def is_connected(self) -> bool:
+        return self._link is not None
+
+    @property
+    def is_calibrated(self) -> bool:
+        return True  # stick calibration lives in the config
+
+    def calibrate(self) -> None:
+        pass
+
+    def configure(self) -> None:
+        pass
+
+    def connect(self, calibrate: bool = True) -> None:
+        if self._link is not None:
+            raise DeviceAlreadyConnectedError(f"{self} already connected")
+        cfg = self.config
+        check_url(cfg.mavlink_url)
+        self._link = acquire_link(
+            cfg.mavlink_url,
+            cfg.baud,
+            cfg.connect_timeout_s,
+            system_id=cfg.system_id,
+            component_id=cfg.component_id,
+            target_system=cfg.target_system,
+            target_component=cfg.target_component,
+        )
+        self._link.teleop_readers += 1
+        logger.info("%s reading the transmitter on %s", self, cfg.mavlink_url)
+
+    def get_action(self) -> dict[str, Any]:
+        if self._link is None:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        cfg = self.config
+        state = self._link.state()
+        now = time.monotonic()
+        steer = state.rc_channels[cfg.stick_steering_channel - 1]
+        throttle = state.rc_channels[cfg.stick_throttle_channel - 1]
+        fresh = state.rc_at is not None and now - state.rc_at <= cfg.rc_timeout_s
+        if not (fresh and is_valid_pulse(steer) and is_valid_pulse(throttle)):
+            if not self._stale_warned:
+                logger.warning(
+                    "no valid transmitter sticks on channels %d/%d (RC_CHANNELS %s): neutral action",
+                    cfg.stick_steering_channel,
+                    cfg.stick_throttle_channel,
+                    "stale" if not fresh else f"{steer}/{throttle} µs",
+                )
+                self._stale_warned = True
+            return {STEERING_COLUMN: 0.0, THROTTLE_COLUMN: 0.0}
+        self._stale_warned = False
+        return {
+            STEERING_COLUMN: self._deadband(cfg.steering_pwm.from_pwm(steer)),
+            THROTTLE_COLUMN: self._deadband(cfg.throttle_pwm.from_pwm(throttle)),
+        }
+
+    def _deadband(self, value: float) -> float:
+        return 0.0 if abs(value) < self.config.deadband else float(value)
+
+    def send_feedback(self, feedback: dict[str, Any]) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        link = self._link
+        if link is None:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        self._link = None
+        link.teleop_readers -= 1
+        release_link(link)

@@ -1,0 +1,244 @@
+"""The stock LeRobot CLIs drive the truck end to end: `lerobot-record`, `lerobot-teleoperate` and
+`lerobot-rollout` in subprocesses, against the simulated autopilot (real MAVLink over loopback
+UDP) and the frame server (LeRobot's own `zmq` cameras), writing real datasets.
+"""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip(
+    "zmq", reason="pyzmq (LeRobot's zmq cameras) is a dependency of lerobot_policy_cil: pip install -e ."
+)
+
+from lerobot_cil.contract import CAMERA_NAMES
+from lerobot_cil.truck.fake_autopilot import FakeRover
+from lerobot_cil.truck.frame_server import FrameServer, pattern_source
+from lerobot_cil.truck.pwm import ChannelCalibration
+from lerobot_cil.truck.testing import wait_until, zmq_cameras_cli
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+# The driver weaves: steering stick (and its copy on channel 2) as a sine, a little throttle.
+STICK_AMPLITUDE_US = 300
+
+
+def _registered_by_package() -> bool:
+    """Does `lerobot_cil/__init__.py` import the truck package (so plugin discovery registers it)?"""
+    import ast
+
+    import lerobot_cil
+
+    tree = ast.parse(Path(lerobot_cil.__file__).read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import) and any(a.name.startswith("lerobot_cil.truck") for a in node.names):
+            return True
+        if isinstance(node, ast.ImportFrom) and node.module is not None:
+            if node.module.startswith("lerobot_cil.truck"):
+                return True
+            if node.module == "lerobot_cil" and any(a.name == "truck" for a in node.names):
+                return True
+    return False
+
+
+# The plain console scripts once `lerobot_cil/__init__.py` imports `lerobot_cil.truck` (plugin
+# discovery imports `lerobot_cil`); until then the same main() behind a one-line import.
+PLAIN = _registered_by_package()
+
+
+def cli(script: str, module: str, *args: str, timeout: float = 150) -> subprocess.CompletedProcess:
+    if PLAIN:
+        cmd = [str(BIN / script), *args]
+    else:
+        cmd = [sys.executable, "-c", f"import lerobot_cil.truck; from {module} import main; main()", *args]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=timeout)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-6000:]
+    return result
+
+
+DRIVER = {"hands_on": True}
+
+
+def sticks(t: float) -> dict[int, int]:
+    if not DRIVER["hands_on"]:
+        return {1: 1500, 2: 1500, 3: 1500, 4: 1500}
+    steer = round(1500 + STICK_AMPLITUDE_US * math.sin(2 * math.pi * t / 2.0))
+    return {1: steer, 2: steer, 3: 1600, 4: 1600}
+
+
+@pytest.fixture(scope="module")
+def truck():
+    radio = {5: 1000, 6: 1000}  # command switch low (left), follow switch off
+    with (
+        FakeRover(
+            radio=radio, radio_script=sticks, heartbeat_s=0.2, params={"RC_OVERRIDE_TIME": -1}
+        ) as rover,
+        FrameServer(0, {n: pattern_source(200, 88, i) for i, n in enumerate(CAMERA_NAMES)}, fps=30) as frames,
+    ):
+        yield rover, frames
+
+
+def robot_args(rover: FakeRover, frames: FrameServer) -> list[str]:
+    url = f"udpout:127.0.0.1:{rover.port}"
+    return [
+        "--robot.type=traxxas",
+        f"--robot.mavlink_url={url}",
+        f"--robot.cameras={zmq_cameras_cli(frames.port)}",
+        "--robot.connect_timeout_s=5",
+    ]
+
+
+@pytest.fixture(scope="module")
+def recorded(truck, tmp_path_factory):
+    rover, frames = truck
+    root = tmp_path_factory.mktemp("truck") / "drive"
+    start = len(rover.received)
+    cli(
+        "lerobot-record",
+        "lerobot.scripts.lerobot_record",
+        *robot_args(rover, frames),
+        "--robot.noise.fraction=0.5",
+        "--robot.noise.min_duration_s=0.3",
+        "--robot.noise.max_duration_s=0.8",
+        "--robot.noise_seed=1",
+        "--teleop.type=traxxas_rc",
+        f"--teleop.mavlink_url=udpout:127.0.0.1:{rover.port}",
+        "--dataset.repo_id=local/truck_drive",
+        f"--dataset.root={root}",
+        "--dataset.num_episodes=1",
+        "--dataset.episode_time_s=2",
+        "--dataset.reset_time_s=0",
+        "--dataset.fps=15",
+        "--dataset.single_task=drive",
+        "--dataset.push_to_hub=false",
+        "--dataset.streaming_encoding=false",
+        "--play_sounds=false",
+    )
+    assert wait_until(lambda: rover.overridden() == [], 1.0), "record left the overrides in place"
+    return root, rover.received[start:]
+
+
+def test_lerobot_record_stores_the_driver_and_labels_the_noise(recorded):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root, overrides = recorded
+    ds = LeRobotDataset("local/truck_drive", root=root)
+    assert ds.meta.robot_type == "traxxas"
+    state_names = ds.meta.features["observation.state"]["names"]
+    assert state_names == ["speed.vel", "command.pos", "steering_noise.pos", "takeover.pos"]
+    assert ds.meta.features["action"]["names"] == ["steering.pos", "throttle.pos"]
+    assert {f"observation.images.{n}" for n in CAMERA_NAMES} <= set(ds.meta.features)
+    assert 20 <= ds.num_frames <= 31
+    frame = ds[0]
+    assert frame["observation.images.center"].shape == (3, 88, 200)
+
+    table = ds.hf_dataset.with_format("numpy")
+    state, action = np.stack(table["observation.state"]), np.stack(table["action"])
+    speed, command, noise, takeover = state.T
+    assert np.all(command == 1.0) and np.all(takeover == 0.0)  # switch low -> left; no takeover
+    assert speed[-1] > 0.5  # the simulated truck moved under the driver's throttle (0.2)
+    # The dataset holds the driver's sticks: inside the stick's range, and throttle as held.
+    assert np.abs(action[:, 0]).max() <= STICK_AMPLITUDE_US / 500 + 0.01
+    np.testing.assert_allclose(action[:, 1], 0.2, atol=0.01)
+    # The truck got driver + noise: every noisy frame's steering pulse went out on channel 1.
+    noisy = np.abs(noise) > 1e-3
+    assert noisy.sum() >= 3, "no noise event in 2 s at fraction 0.5"
+    cal = ChannelCalibration()
+    sent = {r.values[0] for r in overrides}
+    for a, n in zip(action[noisy, 0], noise[noisy], strict=True):
+        pulse = cal.to_pwm(float(np.clip(a + n, -1, 1)))
+        assert any(abs(pulse - s) <= 1 for s in sent), (
+            f"no override near {pulse} µs for action {a} + noise {n}"
+        )
+    # ...and those pulses differ from what the driver alone would have produced.
+    assert any(
+        abs(cal.to_pwm(float(a + n)) - cal.to_pwm(float(a))) > 20
+        for a, n in zip(action[noisy, 0], noise[noisy], strict=True)
+    )
+
+
+def test_lerobot_teleoperate_relays_the_sticks(truck):
+    rover, frames = truck
+    start = len(rover.received)
+    cli(
+        "lerobot-teleoperate",
+        "lerobot.scripts.lerobot_teleoperate",
+        *robot_args(rover, frames)[:2],
+        "--robot.cameras={}",  # a traxxas without cameras is valid (bench checks)
+        "--teleop.type=traxxas_rc",
+        f"--teleop.mavlink_url=udpout:127.0.0.1:{rover.port}",
+        "--fps=30",
+        "--teleop_time_s=1.5",
+    )
+    got = rover.received[start:]
+    driving = [r for r in got if r.values[0] not in (0, 65535)]
+    assert len(driving) > 20
+    steering = np.array([r.values[0] for r in driving])
+    assert steering.max() - steering.min() > 200  # it followed the weaving stick
+    throttle = [r.values[2] for r in driving]
+    assert throttle.count(1600) > 20  # throttle stick 0.2 -> 1600 µs (limit 0.5)
+    assert set(throttle) <= {1600, 1500}  # and neutral while disconnecting
+    assert wait_until(lambda: rover.overridden() == [], 1.0)
+
+
+def test_lerobot_rollout_drives_with_a_cil_policy(truck, recorded, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_cil.policies import BranchedCILConfig
+
+    rover, frames = truck
+    root, _ = recorded
+    ds = LeRobotDataset("local/truck_drive", root=root)
+    config = BranchedCILConfig(device="cpu")
+    policy = make_policy(config, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=ds.meta.stats)
+    checkpoint = tmp_path / "policy"
+    for part in (policy, pre, post):
+        part.save_pretrained(checkpoint)
+    args = [
+        "--strategy.type=base",
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        *robot_args(rover, frames),
+        "--robot.watchdog_s=2.0",  # CPU inference on a loaded 2-core machine can be slow
+        "--fps=15",
+        "--duration=60",
+        "--play_sounds=false",
+        "--return_to_initial_position=false",
+    ]
+    if PLAIN:
+        cmd = [str(BIN / "lerobot-rollout"), *args]
+    else:
+        main = "import lerobot_cil.truck; from lerobot.scripts.lerobot_rollout import main; main()"
+        cmd = [sys.executable, "-c", main, *args]
+    DRIVER["hands_on"] = False  # the policy drives; the driver watches
+    start = len(rover.received)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    try:
+
+        def policy_driving() -> list:
+            return [r for r in rover.received[start:] if r.values[0] not in (0, 65535)]
+
+        assert wait_until(lambda: len(policy_driving()) > 20 or proc.poll() is not None, 90, 0.1)
+        assert proc.poll() is None, proc.communicate()[0][-5000:]
+        assert all(1000 <= r.values[0] <= 2000 and 1250 <= r.values[2] <= 1750 for r in policy_driving())
+        assert rover.overridden() == [1, 3]
+        DRIVER["hands_on"] = True  # the driver grabs the sticks: takeover
+        assert wait_until(lambda: rover.overridden() == [], 1.5)
+        proc.send_signal(signal.SIGINT)  # ^C: LeRobot tears down, the robot disconnects
+        output = proc.communicate(timeout=60)[0]
+    finally:
+        DRIVER["hands_on"] = True
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert "driver takeover #1: policy disengaged" in output, output[-4000:]
+    assert "overrides released" in output
+    assert rover.overridden() == []
