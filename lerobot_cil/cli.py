@@ -22,6 +22,18 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.convert.carla100",
         "convert CARLA100 / COiLTRAiNE episodes into a CIL dataset",
     ),
+    "collect": (
+        "lerobot_cil.sim.collect",
+        "record the scripted expert in the cil_town simulator as a LeRobot dataset",
+    ),
+    "benchmark": (
+        "lerobot_cil.sim.benchmark",
+        "CoRL2017-style driving benchmark in cil_town (a policy or --expert)",
+    ),
+    "sim-throughput": (
+        "lerobot_cil.sim.throughput",
+        "measure the simulator's steps/s (render, physics, expert)",
+    ),
     "fake-autopilot": (
         "lerobot_cil.truck.fake_autopilot",
         "a simulated ArduPilot Rover on MAVLink/UDP, for the truck without a truck",

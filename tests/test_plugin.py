@@ -25,6 +25,8 @@ def test_lerobot_plugin_discovery_registers_every_type():
         "from lerobot.teleoperators import TeleoperatorConfig\n"
         "assert 'traxxas' in RobotConfig.get_known_choices()\n"
         "assert 'traxxas_rc' in TeleoperatorConfig.get_known_choices()\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "assert 'cil_town' in EnvConfig.get_known_choices()\n"
         "heavy = [m for m in ('cv2', 'pymavlink', 'panda3d', 'zmq') if m in sys.modules]\n"
         "assert not heavy, heavy\n"
     )

@@ -1,0 +1,96 @@
+"""The scripted expert: pure-pursuit lane-centre tracking, curvature-aware speed control, and
+keeping its distance from vehicles on its path. It knows the route; the planner's commands are
+for the learner."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lerobot_cil.sim.planner import Progress, Route
+from lerobot_cil.sim.vehicle import Vehicle
+
+
+@dataclass(frozen=True)
+class ExpertParams:
+    cruise: float = 7.0  # m/s (about 25 km/h)
+    lateral_accel: float = 2.0  # m/s^2 allowed in curves
+    comfort_brake: float = 2.5  # m/s^2 used to plan slowing down
+    lookahead_min: float = 4.0
+    lookahead_gain: float = 0.6  # s
+    speed_gain: float = 0.6  # throttle per m/s of error
+    stop_gap: float = 3.0  # metres kept to a vehicle ahead
+
+
+class Expert:
+    def __init__(self, route: Route, params: ExpertParams | None = None):
+        self.route = route
+        self.params = params or ExpertParams()
+        self.progress = Progress(route)
+        p = self.params
+        path = route.path
+        yaw = np.unwrap(np.arctan2(path.tangents[:, 1], path.tangents[:, 0]))
+        ds = np.maximum(np.gradient(path.s), 1e-6)
+        curvature = np.abs(np.gradient(yaw) / ds)
+        curvature = np.convolve(curvature, np.ones(5) / 5, mode="same")
+        self.curve_speed = np.minimum(p.cruise, np.sqrt(p.lateral_accel / np.maximum(curvature, 1e-6)))
+
+    def next_intersection(self, s: float) -> tuple[int, float, float] | None:
+        """(node, s_enter, s_exit) of the next intersection on the route not yet left."""
+        for node, _, s_enter, s_exit in self.route.turns:
+            if s <= s_exit:
+                return node, s_enter, s_exit
+        return None
+
+    def target_speed(
+        self, s: float, obstacles: np.ndarray, busy_nodes=frozenset(), walkers: np.ndarray | None = None
+    ) -> float:
+        p, path = self.params, self.route.path
+        ahead = (path.s >= s) & (path.s <= s + 30.0)
+        dist = path.s[ahead] - s
+        # Slow down in time for curves ahead.
+        allowed = np.sqrt(self.curve_speed[ahead] ** 2 + 2 * p.comfort_brake * dist)
+        target = float(allowed.min()) if allowed.size else p.cruise
+        # Vehicles on the path ahead and walkers on the road near it; only what is ahead of the
+        # front bumper counts (something beside the car is passing, and waiting for it would
+        # deadlock). Walkers on the sidewalk are 3 m from the lane centre, outside the margin.
+        front = (path.s > s + 2.25) & (path.s < s + 27.0)
+        pts, along = path.points[front], path.s[front] - s
+        for points, margin in ((obstacles, 2.4), (walkers, 2.6)):
+            if points is None or not len(points) or not len(pts):
+                continue
+            d = np.linalg.norm(points[:, None, :] - pts[None], axis=-1)  # (obstacles, path points)
+            blocked = (d < margin).any(axis=0)
+            if blocked.any():
+                gap = along[int(np.argmax(blocked))] - 4.5
+                target = min(target, max(0.0, np.sqrt(max(0.0, 2 * 3.0 * (gap - p.stop_gap)))))
+        # Wait before an intersection another car is crossing.
+        junction = self.next_intersection(s)
+        if junction is not None and junction[0] in busy_nodes and s < junction[1] - 0.5:
+            target = min(target, float(np.sqrt(2 * 3.0 * max(0.0, junction[1] - 1.0 - s))))
+        return target
+
+    def act(
+        self,
+        vehicle: Vehicle,
+        obstacles: np.ndarray | None = None,
+        busy_nodes=frozenset(),
+        walkers: np.ndarray | None = None,
+    ) -> tuple[float, float]:
+        """(steering, throttle) in the contract's ranges; `obstacles`: other cars' centres (n, 2),
+        `busy_nodes`: intersections other cars are crossing, `walkers`: pedestrians (m, 2)."""
+        p, state, path = self.params, vehicle.state, self.route.path
+        s = self.progress.update(state.position)
+        lookahead = max(p.lookahead_min, p.lookahead_gain * state.speed + 2.0)
+        target_point, _ = path.at(s + lookahead)
+        if s + lookahead > path.length:  # extend the last direction beyond the goal
+            target_point = path.points[-1] + path.tangents[-1] * (s + lookahead - path.length)
+        rel = target_point - state.position
+        alpha = np.arctan2(rel[1], rel[0]) - state.yaw
+        alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+        wheel = np.arctan2(2 * vehicle.params.wheelbase * np.sin(alpha), max(np.linalg.norm(rel), 1e-3))
+        steering = float(np.clip(-wheel / vehicle.params.max_steer, -1.0, 1.0))
+        target = self.target_speed(s, obstacles, busy_nodes, walkers)
+        throttle = p.speed_gain * (target - state.speed)
+        if target < 0.3 and state.speed < 0.5:
+            throttle = -1.0  # hold still
+        return steering, float(np.clip(throttle, -1.0, 1.0))

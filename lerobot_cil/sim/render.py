@@ -1,0 +1,537 @@
+"""Panda3D rendering of a town with the software renderer (`p3tinydisplay`): no GPU, no display.
+
+Three cameras on the ego car's roof (centre, left and right yawed +-30 degrees) render into one
+offscreen buffer. The paper crops its camera frames (sky and bonnet off) before reducing them to
+200x88; here each camera's lens is that crop of a wider frame (`FULL_FRAME`, rows `CROP_ROWS`),
+an off-centre window of the same optics, so only the kept pixels are ever rendered. The tiny renderer has no shaders and shows
+only power-of-two textures, so every texture here is generated at 2^n sizes.
+
+Panda3D is imported on first use, so the rest of the simulator works without it.
+"""
+
+import itertools
+
+import numpy as np
+
+from lerobot_cil.contract import CAMERA_NAMES
+from lerobot_cil.sim.town import (
+    CELL,
+    JUNCTION,
+    OBSTACLE,
+    OFFROAD,
+    ROAD,
+    SIDEWALK,
+    STOP_DISTANCE,
+    Path,
+    Town,
+    right_normal,
+)
+from lerobot_cil.sim.weather import Weather
+
+CAMERA_YAW = {"center": 0.0, "left": 30.0, "right": -30.0}  # degrees, positive: to the left
+CAMERA_HEIGHT = 1.6  # metres above the road
+CAMERA_FORWARD = 0.8  # metres ahead of the car's centre
+CAMERA_HFOV = 90.0
+CAMERA_PITCH = 4.0  # degrees down
+TILE = 30.0  # metres: static geometry is grouped in tiles of this size for view culling
+FAR = 250.0  # metres: the far clipping plane
+HAZE_RANGE = 80.0  # metres: the distance assumed for the haze wherever the ground is not seen
+FULL_FRAME = (132, 200)  # (height, width) of the uncropped camera frame
+CROP_ROWS = (26, 114)  # the rows kept: 88 of them (sky above, bonnet below removed)
+
+_engine = None
+_pipe = None
+
+
+def _panda():
+    """Loads Panda3D with the software renderer, once per process."""
+    global _engine, _pipe
+    if _engine is None:
+        from panda3d.core import GraphicsEngine, GraphicsPipeSelection, loadPrcFileData
+
+        loadPrcFileData(
+            "",
+            "load-display p3tinydisplay\nwindow-type offscreen\naudio-library-name null\n"
+            "sync-video 0\nnotify-level-x11display fatal\nnotify-level-display error\n"
+            "textures-power-2 down\n",
+        )
+        _pipe = GraphicsPipeSelection.get_global_ptr().make_module_pipe("p3tinydisplay")
+        if _pipe is None:
+            raise RuntimeError("Panda3D's software renderer p3tinydisplay is not available")
+        _engine = GraphicsEngine.get_global_ptr()
+    return _engine, _pipe
+
+
+def _pow2(n: int) -> int:
+    return 1 << int(np.ceil(np.log2(max(n, 1))))
+
+
+def _texture(image: np.ndarray, name: str, repeat: bool = True):
+    """A Panda3D texture from an RGB uint8 image whose sides are powers of two."""
+    from panda3d.core import SamplerState, Texture
+
+    h, w = image.shape[:2]
+    if h != _pow2(h) or w != _pow2(w):
+        raise ValueError(f"texture {name} is {w}x{h}; the software renderer needs powers of two")
+    tex = Texture(name)
+    tex.setup_2d_texture(w, h, Texture.T_unsigned_byte, Texture.F_rgb)
+    tex.set_ram_image_as(np.ascontiguousarray(image[::-1]).tobytes(), "RGB")
+    mode = SamplerState.WM_repeat if repeat else SamplerState.WM_clamp
+    tex.set_wrap_u(mode)
+    tex.set_wrap_v(mode)
+    tex.set_minfilter(SamplerState.FT_linear_mipmap_linear)
+    tex.set_magfilter(SamplerState.FT_linear)
+    return tex
+
+
+class _Mesh:
+    """Collects triangles with normals, colours and texture coordinates into one Geom."""
+
+    def __init__(self) -> None:
+        self.v: list[tuple[float, ...]] = []
+        self.n: list[tuple[float, ...]] = []
+        self.c: list[tuple[float, ...]] = []
+        self.t: list[tuple[float, ...]] = []
+        self.tri: list[tuple[int, int, int]] = []
+
+    def quad(self, corners, normal, color, uv=((0, 0), (1, 0), (1, 1), (0, 1))) -> None:
+        base = len(self.v)
+        for p, q in zip(corners, uv, strict=True):
+            self.v.append(tuple(p))
+            self.n.append(tuple(normal))
+            self.c.append((*color, 1.0))
+            self.t.append(tuple(q))
+        self.tri += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
+
+    def triangle(self, corners, normal, color) -> None:
+        base = len(self.v)
+        for p in corners:
+            self.v.append(tuple(p))
+            self.n.append(tuple(normal))
+            self.c.append((*color, 1.0))
+            self.t.append((0.0, 0.0))
+        self.tri.append((base, base + 1, base + 2))
+
+    def box(self, lo, hi, color, roof=None, uv_scale=(1.0, 1.0)) -> None:
+        (x0, y0, z0), (x1, y1, z1) = lo, hi
+        su, sv = uv_scale
+        faces = [  # (corners counter-clockwise seen from outside, normal, texture extent)
+            ([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)], (0, -1, 0), x1 - x0),
+            ([(x1, y1, z0), (x0, y1, z0), (x0, y1, z1), (x1, y1, z1)], (0, 1, 0), x1 - x0),
+            ([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)], (1, 0, 0), y1 - y0),
+            ([(x0, y1, z0), (x0, y0, z0), (x0, y0, z1), (x0, y1, z1)], (-1, 0, 0), y1 - y0),
+        ]
+        for corners, normal, width in faces:
+            u, v = width / su, (z1 - z0) / sv
+            self.quad(corners, normal, color, ((0, 0), (u, 0), (u, v), (0, v)))
+        self.quad([(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)], (0, 0, 1), roof or color)
+
+    def node(self, name: str):
+        from panda3d.core import (
+            Geom,
+            GeomNode,
+            GeomTriangles,
+            GeomVertexData,
+            GeomVertexFormat,
+            GeomVertexWriter,
+        )
+
+        data = GeomVertexData(name, GeomVertexFormat.get_v3n3c4t2(), Geom.UH_static)
+        data.set_num_rows(len(self.v))
+        for column, rows in (("vertex", self.v), ("normal", self.n), ("color", self.c), ("texcoord", self.t)):
+            writer = GeomVertexWriter(data, column)
+            for row in rows:
+                writer.add_data4f(*row) if len(row) == 4 else (
+                    writer.add_data3f(*row) if len(row) == 3 else writer.add_data2f(*row)
+                )
+        prim = GeomTriangles(Geom.UH_static)
+        for a, b, c in self.tri:
+            prim.add_vertices(a, b, c)
+        geom = Geom(data)
+        geom.add_primitive(prim)
+        node = GeomNode(name)
+        node.add_geom(geom)
+        return node
+
+
+def _noise(rng: np.random.Generator, size: int, amount: float) -> np.ndarray:
+    return 1.0 + amount * (rng.random((size, size)) - 0.5)
+
+
+def _ground_image(town: Town, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The ground raster painted in the town's colours with texture noise, padded to 2^n."""
+    style = town.style
+    colors = {
+        OFFROAD: style.grass,
+        SIDEWALK: style.sidewalk,
+        ROAD: style.asphalt,
+        JUNCTION: style.asphalt,
+        OBSTACLE: style.sidewalk,
+    }
+    up = 2  # texels per raster cell
+    cls = np.repeat(np.repeat(town.cls, up, axis=0), up, axis=1)
+    h, w = cls.shape
+    image = np.zeros((_pow2(h), _pow2(w), 3), dtype=np.float32)
+    image[:] = style.grass
+    for k, color in colors.items():
+        image[:h, :w][cls == k] = color
+    grain = 1.0 + 0.18 * (rng.random(image.shape[:2]) - 0.5)
+    image *= grain[..., None]
+    # The texture's row 0 is the north edge.
+    image = image[::-1]
+    extent = np.array([image.shape[1], image.shape[0]]) * CELL / up
+    return (np.clip(image, 0, 1) * 255).astype(np.uint8), extent
+
+
+def _facade_image(style_kind: str, rng: np.random.Generator) -> np.ndarray:
+    """A 64x64 facade: brick courses with small windows, or a glass grid."""
+    size = 64
+    img = np.ones((size, size, 3), dtype=np.float32)
+    if style_kind == "brick":
+        img *= _noise(rng, size, 0.25)[..., None]
+        img[::8] *= 0.75  # mortar courses
+        img[16:40, 12:28] = (0.20, 0.22, 0.28)  # window
+        img[16:40, 36:52] = (0.20, 0.22, 0.28)
+        img[16:40, 19:21] = img[16:40, 43:45] = 0.9
+    else:
+        img *= 0.9
+        for y in range(4, size, 16):
+            for x in range(4, size, 16):
+                img[y : y + 10, x : x + 10] = (0.25, 0.35, 0.50)
+                img[y : y + 3, x : x + 10] = (0.55, 0.65, 0.80)
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+class TownRenderer:
+    """Renders the cameras of the ego car in one town; one instance per environment."""
+
+    def __init__(
+        self,
+        town: Town,
+        cameras: tuple[str, ...] = CAMERA_NAMES,
+        image_size: tuple[int, int] = (88, 200),
+        seed: int = 0,
+    ):
+        unknown = [c for c in cameras if c not in CAMERA_YAW]
+        if unknown:
+            raise ValueError(f"unknown cameras {unknown}; known: {list(CAMERA_YAW)}")
+        engine, pipe = _panda()
+        from panda3d.core import (
+            AmbientLight,
+            Camera,
+            DirectionalLight,
+            FrameBufferProperties,
+            GraphicsOutput,
+            GraphicsPipe,
+            NodePath,
+            PerspectiveLens,
+            Texture,
+            WindowProperties,
+        )
+
+        self.town, self.cameras, self.image_size = town, tuple(cameras), image_size
+        height, width = image_size
+        crop = CROP_ROWS[1] - CROP_ROWS[0]
+        if abs(width / height - FULL_FRAME[1] / crop) > 0.03:
+            raise ValueError(f"image_size must keep the aspect {FULL_FRAME[1]}:{crop}, got {height}x{width}")
+        self._engine = engine
+        fb = FrameBufferProperties()
+        fb.set_rgb_color(True)
+        fb.set_color_bits(24)
+        fb.set_depth_bits(16)
+        self._buffer = engine.make_output(
+            pipe,
+            f"cil_town_{id(self)}",
+            0,
+            fb,
+            WindowProperties.size(width * len(self.cameras), height),
+            GraphicsPipe.BF_refuse_window,
+        )
+        if self._buffer is None:
+            raise RuntimeError("could not open an offscreen buffer with p3tinydisplay")
+        self._tex = Texture()
+        self._buffer.add_render_texture(self._tex, GraphicsOutput.RTM_copy_ram)
+        self.root = NodePath(f"town_{town.name}")
+        rng = np.random.default_rng(seed)
+        self._build_static(rng)
+        self._cars: list = []
+        self._car_colors: list[int] = []
+        self._car_geom = self._car_models()
+        self._walkers: list = []
+        self._walker_geom = self._walker_models()
+        self.rig = self.root.attach_new_node("camera_rig")
+        self._regions = []
+        for i, name in enumerate(self.cameras):
+            lens = PerspectiveLens()
+            # Film units: focal length 1, the full frame is 2 tan(hfov/2) wide; the film is the crop.
+            film_w = 2.0 * np.tan(np.radians(CAMERA_HFOV / 2))
+            pixel = film_w / FULL_FRAME[1]
+            lens.set_focal_length(1.0)
+            lens.set_film_size(film_w, crop * pixel)
+            centre_row = (CROP_ROWS[0] + CROP_ROWS[1]) / 2
+            lens.set_film_offset(0.0, -(centre_row - FULL_FRAME[0] / 2) * pixel)
+            lens.set_near_far(0.3, FAR)
+            cam = Camera(f"cam_{name}")
+            cam.set_lens(lens)
+            cnp = self.rig.attach_new_node(cam)
+            cnp.set_pos(0.0, CAMERA_FORWARD, CAMERA_HEIGHT)
+            cnp.set_hpr(CAMERA_YAW[name], -CAMERA_PITCH, 0.0)
+            n = len(self.cameras)
+            region = self._buffer.make_display_region(i / n, (i + 1) / n, 0.0, 1.0)
+            region.set_camera(cnp)
+            region.set_clear_color_active(True)
+            region.set_clear_depth_active(True)
+            self._regions.append(region)
+        self._ambient = self.root.attach_new_node(AmbientLight("ambient"))
+        self._sun = self.root.attach_new_node(DirectionalLight("sun"))
+        self.root.set_light(self._ambient)
+        self.root.set_light(self._sun)
+        self._buffer.set_active(False)
+        self.weather: Weather | None = None
+        # Rows of the full frame that the output rows show, for the screen-space haze.
+        self._rows = CROP_ROWS[0] + (np.arange(height) + 0.5) * crop / height - 0.5
+        self._haze: np.ndarray | None = None
+        self._haze_color = np.zeros(3, dtype=np.float32)
+
+    # --- scene -------------------------------------------------------------------------------
+
+    def _build_static(self, rng: np.random.Generator) -> None:
+        town, style = self.town, self.town.style
+        ground, extent = _ground_image(town, rng)
+        lo = town.origin
+        mesh = _Mesh()
+        hi = lo + extent
+        mesh.quad(
+            [(lo[0], lo[1], 0), (hi[0], lo[1], 0), (hi[0], hi[1], 0), (lo[0], hi[1], 0)],
+            (0, 0, 1),
+            (1.0, 1.0, 1.0),
+        )
+        node = self.root.attach_new_node(mesh.node("ground"))
+        node.set_texture(_texture(ground, "ground", repeat=False))
+        # Grass all around, beyond the raster.
+        far = _Mesh()
+        big = 2000.0
+        far.quad(
+            [(-big, -big, -0.05), (big, -big, -0.05), (big, big, -0.05), (-big, big, -0.05)],
+            (0, 0, 1),
+            style.grass,
+        )
+        self.root.attach_new_node(far.node("far_ground"))
+        # Lane markings: a dashed centre line between junctions, stop lines at intersections.
+        marks = _Mesh()
+        for a, b in town.edges:
+            c = Path(town.centerline(a, b))
+            normals = right_normal(c.tangents)
+            for s0 in np.arange(STOP_DISTANCE, c.length - STOP_DISTANCE - 3.0, 6.0):
+                i0, i1 = np.searchsorted(c.s, [s0, s0 + 3.0])
+                i1 = min(i1, len(c.points) - 1)
+                p0, p1, n0, n1 = c.points[i0], c.points[i1], normals[i0], normals[i1]
+                w = 0.08
+                marks.quad(
+                    [
+                        (*(p0 - n0 * w), 0.02),
+                        (*(p0 + n0 * w), 0.02),
+                        (*(p1 + n1 * w), 0.02),
+                        (*(p1 - n1 * w), 0.02),
+                    ],
+                    (0, 0, 1),
+                    style.marking,
+                )
+        for (_u, v), lane in town.lanes.items():
+            if not town.is_intersection(v):
+                continue
+            p, t = lane.points[-1], lane.tangents[-1]
+            n = np.array([t[1], -t[0]])
+            a0, a1 = p - n * 1.7, p + n * 1.7
+            marks.quad(
+                [(*a0, 0.02), (*(a0 + t * 0.4), 0.02), (*(a1 + t * 0.4), 0.02), (*a1, 0.02)],
+                (0, 0, 1),
+                (0.95, 0.95, 0.95),
+            )
+        self.root.attach_new_node(marks.node("markings"))
+        # Buildings with a procedural facade texture.
+        facade = _texture(_facade_image(style.building_texture, rng), "facade")
+        # One mesh per tile of the town, so that Panda3D culls what the cameras cannot see.
+        tiles: dict[tuple[int, int], _Mesh] = {}
+
+        def tile(x: float, y: float) -> _Mesh:
+            return tiles.setdefault((int(x // TILE), int(y // TILE)), _Mesh())
+
+        for b in town.buildings:
+            (cx, cy), (sx, sy) = b.center, b.size
+            houses = tile(cx, cy)
+            color = style.building_colors[b.color]
+            roof = tuple(0.6 * np.array(color))
+            houses.box(
+                (cx - sx / 2, cy - sy / 2, 0), (cx + sx / 2, cy + sy / 2, b.height), color, roof, (6, 6)
+            )
+            if style.building_texture == "glass" and b.height > 18:  # towers step back near the top
+                houses.box(
+                    (cx - sx / 3, cy - sy / 3, b.height),
+                    (cx + sx / 3, cy + sy / 3, b.height * 1.25),
+                    color,
+                    roof,
+                    (6, 6),
+                )
+        buildings = self.root.attach_new_node("buildings")
+        buildings.set_texture(facade)
+        for key, mesh in sorted(tiles.items()):
+            buildings.attach_new_node(mesh.node(f"buildings_{key[0]}_{key[1]}"))
+        # Trees and lamp posts.
+        tiles = {}
+        for prop in town.props:
+            x, y = prop.position
+            props = tile(x, y)
+            if prop.kind == "pole":
+                props.box((x - 0.1, y - 0.1, 0), (x + 0.1, y + 0.1, prop.height), (0.25, 0.25, 0.28))
+                props.box(
+                    (x - 0.4, y - 0.2, prop.height - 0.2), (x + 0.4, y + 0.2, prop.height), (0.9, 0.9, 0.7)
+                )
+                continue
+            props.box((x - 0.2, y - 0.2, 0), (x + 0.2, y + 0.2, 2.0), (0.35, 0.25, 0.15))
+            green = (0.15, 0.40, 0.15) if style.tree_kind == "pine" else (0.25, 0.55, 0.20)
+            _crown(props, x, y, prop.height, style.tree_kind, green)
+        props_root = self.root.attach_new_node("props")
+        for key, mesh in sorted(tiles.items()):
+            props_root.attach_new_node(mesh.node(f"props_{key[0]}_{key[1]}"))
+
+    def _car_models(self) -> list:
+        palette = [
+            (0.8, 0.1, 0.1),
+            (0.1, 0.3, 0.8),
+            (0.9, 0.9, 0.9),
+            (0.1, 0.1, 0.1),
+            (0.9, 0.7, 0.1),
+            (0.2, 0.6, 0.3),
+            (0.5, 0.5, 0.55),
+            (0.6, 0.2, 0.6),
+        ]
+        models = []
+        for color in palette:
+            mesh = _Mesh()
+            mesh.box((-0.95, -2.25, 0.3), (0.95, 2.25, 1.0), color)  # body (model y forward)
+            mesh.box((-0.8, -1.2, 1.0), (0.8, 0.9, 1.5), (0.15, 0.18, 0.22))  # cabin
+            models.append(mesh.node("car"))
+        return models
+
+    def _walker_models(self) -> list:
+        shirts = [(0.8, 0.2, 0.2), (0.2, 0.4, 0.8), (0.9, 0.8, 0.2), (0.3, 0.6, 0.3), (0.9, 0.9, 0.9)]
+        models = []
+        for shirt in shirts:
+            mesh = _Mesh()
+            mesh.box((-0.2, -0.15, 0.0), (0.2, 0.15, 0.9), (0.2, 0.2, 0.3))  # legs
+            mesh.box((-0.25, -0.15, 0.9), (0.25, 0.15, 1.5), shirt)  # torso
+            mesh.box((-0.12, -0.12, 1.5), (0.12, 0.12, 1.75), (0.85, 0.65, 0.5))  # head
+            models.append(mesh.node("walker"))
+        return models
+
+    def set_weather(self, weather: Weather) -> None:
+        self.weather = weather
+        self._ambient.node().set_color((*weather.ambient, 1))
+        self._sun.node().set_color((*weather.sun, 1))
+        self._sun.set_hpr(*weather.sun_hpr)
+        self._haze = _haze_weights(weather.fog_density, self._rows)[:, None, None]
+        self._haze_color = np.array(weather.fog, dtype=np.float32) * 255.0 * self._haze
+        for region in self._regions:
+            region.set_clear_color((*weather.sky, 1))
+        wet = 1.0 - 0.35 * weather.wetness
+        self.root.find("ground").set_color_scale(wet, wet, wet * 1.05, 1)
+
+    def set_traffic(self, poses: list[tuple[np.ndarray, np.ndarray]], colors: list[int]) -> None:
+        from panda3d.core import GeomNode
+
+        while len(self._cars) < len(poses):
+            self._cars.append(self.root.attach_new_node(GeomNode(f"car_{len(self._cars)}")))
+            self._car_colors.append(-1)
+        for k, car in enumerate(self._cars):
+            if k >= len(poses):
+                car.hide()
+                continue
+            car.show()
+            (x, y), (hx, hy) = poses[k]
+            car.set_pos(float(x), float(y), 0.0)
+            car.set_h(float(np.degrees(np.arctan2(hy, hx)) - 90.0))
+            color = colors[k] % len(self._car_geom) if k < len(colors) else 0
+            if self._car_colors[k] != color:  # new geometry only when the colour changes
+                car.node().remove_all_geoms()
+                car.node().add_geoms_from(self._car_geom[color])
+                self._car_colors[k] = color
+
+    def set_pedestrians(self, positions: np.ndarray) -> None:
+        while len(self._walkers) < len(positions):
+            k = len(self._walkers)
+            self._walkers.append(self.root.attach_new_node(self._walker_geom[k % len(self._walker_geom)]))
+        for k, walker in enumerate(self._walkers):
+            if k >= len(positions):
+                walker.hide()
+                continue
+            walker.show()
+            walker.set_pos(float(positions[k][0]), float(positions[k][1]), 0.0)
+
+    def render(self, x: float, y: float, yaw: float) -> dict[str, np.ndarray]:
+        """Frames of every camera for the car at (x, y, yaw): {camera: H x W x 3 uint8}."""
+        if self.weather is None:
+            raise RuntimeError("call set_weather() before render()")
+        self.rig.set_pos(x, y, 0.0)
+        self.rig.set_h(float(np.degrees(yaw)) - 90.0)
+        self._buffer.set_active(True)
+        self._engine.render_frame()
+        self._buffer.set_active(False)
+        tex = self._tex
+        raw = np.frombuffer(tex.get_ram_image_as("RGB"), dtype=np.uint8)
+        full = raw.reshape(tex.get_y_size(), tex.get_x_size(), 3)[::-1]
+        width = self.image_size[1]
+        frames = {}
+        for i, name in enumerate(self.cameras):
+            view = full[:, i * width : (i + 1) * width]
+            if self._haze is not None:
+                view = (view * (1.0 - self._haze) + self._haze_color).astype(np.uint8)
+            frames[name] = np.ascontiguousarray(view)
+        return frames
+
+    def close(self) -> None:
+        if self._buffer is not None:
+            self._engine.remove_window(self._buffer)
+            self._buffer = None
+        self.root.remove_node()
+
+
+def _haze_weights(density: float, rows: np.ndarray) -> np.ndarray | None:
+    """Fog, done in screen space because the software renderer has none: each image row is blended
+    with the fog colour by 1 - exp(-density * d), d the distance to the ground seen in that row
+    (exact for the road, capped at HAZE_RANGE, which is what objects above the horizon get)."""
+    if density <= 0:
+        return None
+    height, width = FULL_FRAME
+    half_v = np.arctan(np.tan(np.radians(CAMERA_HFOV / 2)) * height / width)
+    y = ((rows + 0.5) - height / 2) / (height / 2)  # -1 top ... +1 bottom
+    below = np.radians(CAMERA_PITCH) + np.arctan(y * np.tan(half_v))
+    distance = np.where(below > 0, CAMERA_HEIGHT / np.tan(np.maximum(below, 1e-6)), np.inf)
+    distance = np.minimum(distance, HAZE_RANGE)
+    return (1.0 - np.exp(-density * distance)).astype(np.float32)
+
+
+def _crown(mesh: _Mesh, x: float, y: float, height: float, kind: str, color) -> None:
+    """A low-poly crown: a cone for pines, a double pyramid for round trees."""
+    sides = 6
+    angles = np.linspace(0, 2 * np.pi, sides + 1)
+    if kind == "pine":
+        base, top, radius = 1.5, height + 1.0, 1.4
+        ring = [(x + radius * np.cos(a), y + radius * np.sin(a), base) for a in angles]
+        for p, q in itertools.pairwise(ring):
+            normal = _normal(p, q, (x, y, top))
+            mesh.triangle([p, q, (x, y, top)], normal, color)
+        return
+    mid, radius = height - 1.2, 1.8
+    ring = [(x + radius * np.cos(a), y + radius * np.sin(a), mid) for a in angles]
+    for p, q in itertools.pairwise(ring):
+        mesh.triangle([p, q, (x, y, height + 0.5)], _normal(p, q, (x, y, height + 0.5)), color)
+        mesh.triangle(
+            [q, p, (x, y, mid - 1.5)], _normal(q, p, (x, y, mid - 1.5)), tuple(0.8 * np.array(color))
+        )
+
+
+def _normal(a, b, c) -> tuple[float, float, float]:
+    n = np.cross(np.subtract(b, a), np.subtract(c, a))
+    n = n / max(np.linalg.norm(n), 1e-9)
+    return (float(n[0]), float(n[1]), float(n[2]))

@@ -1,0 +1,82 @@
+"""Panda3D software rendering of the three cameras: real frames, different towns and weathers."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("panda3d")
+
+from lerobot_cil.sim.render import TownRenderer, _texture
+from lerobot_cil.sim.town import make_town
+from lerobot_cil.sim.weather import TEST_WEATHERS, TRAIN_WEATHERS, weather
+from lerobot_cil.sim.world import task_route
+
+
+def pose(town, seed=0, s=6.0):
+    route = task_route(town, "one_turn", np.random.default_rng(seed))
+    p, t = route.path.at(s)
+    return float(p[0]), float(p[1]), float(np.arctan2(t[1], t[0]))
+
+
+@pytest.fixture(scope="module")
+def renderers():
+    out = {name: TownRenderer(make_town(name)) for name in ("town1", "town2")}
+    yield out
+    for r in out.values():
+        r.close()
+
+
+def test_frames_are_non_trivial_and_deterministic(renderers):
+    r = renderers["town1"]
+    r.set_weather(weather("clear_noon"))
+    frames = r.render(*pose(r.town))
+    assert set(frames) == {"center", "left", "right"}
+    for frame in frames.values():
+        assert frame.shape == (88, 200, 3) and frame.dtype == np.uint8
+        assert frame.std() > 15  # road, sky, buildings: not a flat colour
+        assert (frame > 250).all(axis=-1).mean() < 0.05  # no untextured white surfaces
+        assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 50
+    assert not np.array_equal(frames["left"], frames["right"])
+    again = r.render(*pose(r.town))
+    assert all(np.array_equal(frames[c], again[c]) for c in frames)
+
+
+def test_towns_and_weathers_look_different(renderers):
+    frames = {}
+    for name, r in renderers.items():
+        r.set_weather(weather("clear_noon"))
+        frames[name] = r.render(*pose(r.town))["center"].astype(float)
+    assert np.abs(frames["town1"] - frames["town2"]).mean() > 20
+    r = renderers["town2"]
+    means = []
+    for name in TRAIN_WEATHERS + TEST_WEATHERS:
+        r.set_weather(weather(name))
+        means.append(r.render(*pose(r.town))["center"].reshape(-1, 3).mean(axis=0))
+    means = np.array(means)
+    distances = np.linalg.norm(means[:, None] - means[None], axis=-1)
+    assert distances[np.triu_indices(len(means), 1)].min() > 3  # every preset is its own look
+
+
+def test_traffic_is_drawn(renderers):
+    r = renderers["town1"]
+    r.set_weather(weather("clear_noon"))
+    x, y, yaw = pose(r.town)
+    empty = r.render(x, y, yaw)["center"]
+    ahead = np.array([x, y]) + 9.0 * np.array([np.cos(yaw), np.sin(yaw)])
+    r.set_traffic([(ahead, np.array([np.cos(yaw), np.sin(yaw)]))], [0])
+    with_car = r.render(x, y, yaw)["center"]
+    r.set_traffic([], [])
+    changed = np.abs(with_car.astype(int) - empty.astype(int)).sum(axis=-1) > 30
+    assert changed[:, 70:130].mean() > 0.05
+    r.set_pedestrians(np.array([[x, y]]) + 6.0 * np.array([[np.cos(yaw), np.sin(yaw)]]))
+    with_walker = r.render(x, y, yaw)["center"]
+    r.set_pedestrians(np.zeros((0, 2)))
+    changed = np.abs(with_walker.astype(int) - empty.astype(int)).sum(axis=-1) > 30
+    assert 0.002 < changed.mean() < 0.2  # a person, not a wall
+    assert np.array_equal(r.render(x, y, yaw)["center"], empty)
+
+
+def test_non_power_of_two_textures_are_refused():
+    with pytest.raises(ValueError, match="powers of two"):
+        _texture(np.zeros((30, 64, 3), np.uint8), "bad")
+    with pytest.raises(ValueError, match="unknown cameras"):
+        TownRenderer(make_town("town1"), cameras=("rear",))

@@ -1,0 +1,196 @@
+"""The simulator's tools end to end: collect -> stock LeRobotDataset -> stock lerobot-train ->
+stock lerobot-eval on env type `cil_town`, and the CoRL2017-style benchmark."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("panda3d")
+
+from lerobot_cil.sim import benchmark, collect
+from lerobot_cil.sim.config_env import CilTownEnvConfig
+from lerobot_cil.sim.env import CilTownEnv
+
+PYTHON = sys.executable
+LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))
+ENV = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1"}
+# The plain console script: plugin discovery registers `cil_town` before it parses --env.type.
+LEROBOT_EVAL = [str(Path(sys.executable).with_name("lerobot-eval"))]
+
+
+@pytest.fixture(scope="module")
+def sim_dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("sim") / "town1"
+    rc = collect.main(
+        [
+            "--town=town1",
+            "--episodes=2",
+            "--noise_fraction=0.3",
+            "--repo_id=local/sim_town1",
+            f"--root={root}",
+            "--seed=0",
+            "--max_steps=12",
+            "--vehicles=4",
+        ]
+    )
+    assert rc == 0
+    return root
+
+
+def test_collected_dataset_loads_with_stock_lerobot_dataset(sim_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset("local/sim_town1", root=sim_dataset)
+    assert dataset.num_episodes == 2 and len(dataset) == 24
+    features = dataset.meta.features
+    assert features["observation.state"]["names"] == ["speed.vel", "command.pos"]
+    assert features["action"]["names"] == ["steering.pos", "throttle.pos"]
+    for camera in ("center", "left", "right"):
+        assert features[f"observation.images.{camera}"]["shape"] == (88, 200, 3)
+    item = dataset[5]
+    assert item["observation.images.center"].shape == (3, 88, 200)
+    assert item["observation.images.center"].float().std() > 0.05
+    commands = torch.stack([dataset[i]["observation.state"][1] for i in range(len(dataset))])
+    assert set(commands.tolist()) <= {0.0, 1.0, 2.0, 3.0}
+    actions = torch.stack([dataset[i]["action"] for i in range(len(dataset))])
+    assert actions.abs().max() <= 1.0 and actions[:, 1].max() > 0  # the expert accelerates from standstill
+
+
+def test_collect_refuses_bad_flags(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        collect.main(["--town=town7", f"--root={tmp_path / 'x'}"])
+    assert "unknown --town=town7" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        collect.main(["--noise_fraction=1.5", f"--root={tmp_path / 'x'}"])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(sim_dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "run"
+    result = subprocess.run(
+        [
+            LEROBOT_TRAIN,
+            "--policy.type=cil_branched",
+            "--policy.device=cpu",
+            "--dataset.repo_id=local/sim_town1",
+            f"--dataset.root={sim_dataset}",
+            "--steps=2",
+            "--batch_size=4",
+            "--save_freq=2",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            "--log_freq=1",
+            f"--output_dir={out}",
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
+    return out / "checkpoints" / "last" / "pretrained_model"
+
+
+def test_lerobot_train_on_a_collected_dataset(checkpoint):
+    assert (checkpoint / "model.safetensors").exists()
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert config["type"] == "cil_branched" and config["state_names"] == ["speed.vel", "command.pos"]
+
+
+def test_gym_env_layout_and_success_flag():
+    env = CilTownEnv("town2", route_task="straight", cameras=("center", "left"), episode_length=6)
+    obs, info = env.reset(seed=3)
+    assert obs["pixels"]["center"].shape == (88, 200, 3) and obs["agent_pos"].dtype == np.float32
+    assert env.observation_space.contains(obs)
+    assert obs["agent_pos"][1] == env.sim.command  # the planner's command, as `command.pos`
+    done, steps = False, 0
+    while not done:
+        obs, _reward, terminated, truncated, info = env.step(np.array([0.0, 0.6], dtype=np.float32))
+        done, steps = terminated or truncated, steps + 1
+    assert steps == 6 and truncated and not info["is_success"] and obs["agent_pos"][0] > 0
+    assert env.render().shape == (88, 400, 3)
+    env.close()
+    with pytest.raises(ValueError, match="unknown cil_town task"):
+        CilTownEnvConfig(task="town3")
+
+
+def test_lerobot_eval_runs_an_episode_with_a_saved_policy(checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    result = subprocess.run(
+        [
+            *LEROBOT_EVAL,
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            "--env.type=cil_town",
+            "--env.task=town2",
+            "--env.route_task=straight",
+            "--env.episode_length=8",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",  # two environments side by side (SyncVectorEnv)
+            f"--output_dir={out}",
+            "--seed=0",
+        ],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-5000:]
+    info = json.loads((out / "eval_info.json").read_text())
+    assert "pc_success" in info["overall"] and len(info["per_task"][0]["metrics"]["successes"]) == 2
+    assert list((out / "videos").rglob("*.mp4"))
+
+
+def test_benchmark_with_a_policy_checkpoint(checkpoint, tmp_path):
+    output = tmp_path / "policy.json"
+    rc = benchmark.main(
+        [
+            "--town=town2",
+            f"--policy.path={checkpoint}",
+            "--episodes_per_task=1",
+            "--tasks=straight",
+            "--weathers=test",
+            f"--output={output}",
+        ]
+    )
+    assert rc == 0
+    result = json.loads(output.read_text())
+    row = result["results"]["test"]["straight"]
+    assert row["episodes"] == 1 and 0.0 <= row["success_rate"] <= 100.0
+    assert set(row["km_per_infraction"]) == {
+        "collision_vehicle",
+        "collision_pedestrian",
+        "collision_static",
+        "opposite_lane",
+        "sidewalk",
+    }
+
+
+def test_benchmark_with_the_expert(tmp_path):
+    output = tmp_path / "results.json"
+    rc = benchmark.main(
+        [
+            "--town=town1",
+            "--expert",
+            "--episodes_per_task=1",
+            "--tasks=straight,one_turn,navigation_dynamic",
+            f"--output={output}",
+        ]
+    )
+    assert rc == 0
+    result = json.loads(output.read_text())
+    for split in ("train", "test"):
+        for task in ("straight", "one_turn", "navigation_dynamic"):
+            assert result["results"][split][task]["success_rate"] == 100.0
+    assert len(result["episodes"]) == 6
+    from PIL import Image
+
+    assert Image.open(output.with_suffix(".png")).size[0] > 500
+    with pytest.raises(SystemExit):
+        benchmark.main(["--town=town1", f"--output={output}"])  # neither --expert nor --policy.path
