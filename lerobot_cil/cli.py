@@ -9,7 +9,14 @@ import sys
 
 # subcommand -> (module with a `main(argv) -> int`, one-line description)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("lerobot_cil.demo", "generate data, train with lerobot-train, show the policy obeying commands"),
+    "demo": (
+        "lerobot_cil.demo",
+        "the main job: collect in the simulator, train with lerobot-train, benchmark",
+    ),
+    "demo-commands": (
+        "lerobot_cil.demo_commands",
+        "command following in minutes on generated frames, against a non-conditional model",
+    ),
     "throughput": (
         "lerobot_cil.benchmarks.throughput",
         "measure training samples/s, inference latency, data loading",

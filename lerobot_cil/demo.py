@@ -1,10 +1,16 @@
-"""The main job until the simulator lands: generate -> train with stock `lerobot-train` -> obey.
+"""The main job: collect -> train -> evaluate, in the embedded simulator, with the stock tools.
 
-1. Writes the synthetic command-following dataset (`lerobot_cil.synthetic`) as a LeRobot dataset.
-2. Trains `cil_branched`, and for comparison a non-conditional `cil_command_input`, with the stock
-   `lerobot-train` console script in a subprocess.
-3. Loads both checkpoints and drives held-out frames with every command: prints a table, writes
-   `command_following.json` and a plot `command_following.png`.
+1. `lerobot-cil collect`: the scripted expert drives random routes in `town1` under the training
+   weathers, with the paper's triangular steering noise 10 % of the time; a LeRobot dataset with
+   three cameras.
+2. The stock `lerobot-train` (a subprocess) trains `cil_branched` on it.
+3. `lerobot-cil benchmark` drives the trained policy on the CoRL2017-style routes in `town1` and
+   in the unseen `town2`, under training and held-out weathers, next to the expert as the ceiling:
+   a table, `summary.json`, and top-down maps of the routes driven.
+
+Every stage is skipped when its output exists (`--retrain` trains again), so a stopped run goes
+on where it stopped. The default sizes take about a quarter of an hour on two CPU cores and are
+a smoke-scale run, not a result: `lerobot-cil reproduce` is the experiment.
 """
 
 import argparse
@@ -15,163 +21,119 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
-import torch
-
 from lerobot_cil.cli import add_bool_flag
-from lerobot_cil.contract import COMMAND_NAMES
-from lerobot_cil.synthetic import (
-    expert_action,
-    observation_batch,
-    random_scenes,
-    write_command_following_dataset,
-)
 
-REPO_ID = "local/cil_synthetic"
-MODELS = {
-    "branched": ["--policy.type=cil_branched"],
-    "non_conditional": ["--policy.type=cil_command_input", "--policy.conditioning=none"],
-}
+REPO_ID = "local/cil_demo_town1"
 
 
-def train(name: str, dataset_root: Path, output: Path, args: argparse.Namespace) -> Path:
-    checkpoint = output / "train" / name / "checkpoints" / "last" / "pretrained_model"
+def collect(args: argparse.Namespace, root: Path) -> None:
+    if (root / "meta" / "info.json").exists():
+        print(f"[demo] reusing the dataset at {root}")
+        return
+    from lerobot_cil.sim import collect as sim_collect
+
+    shutil.rmtree(root, ignore_errors=True)
+    argv = [
+        "--town=town1",
+        f"--episodes={args.episodes}",
+        "--noise_fraction=0.1",
+        f"--repo_id={REPO_ID}",
+        f"--root={root}",
+        f"--seed={args.seed}",
+        f"--max_steps={args.max_steps}",
+        "--weather=train",
+    ]
+    if sim_collect.main(argv) != 0:
+        raise RuntimeError("collect failed")
+
+
+def train(args: argparse.Namespace, root: Path, output: Path) -> Path:
+    checkpoint = output / "checkpoints" / "last" / "pretrained_model"
     if checkpoint.exists() and not args.retrain:
         print(f"[demo] reusing {checkpoint}")
         return checkpoint
-    shutil.rmtree(output / "train" / name, ignore_errors=True)
+    shutil.rmtree(output, ignore_errors=True)
     command = [
         str(Path(sys.executable).with_name("lerobot-train")),
-        *MODELS[name],
+        "--policy.type=cil_branched",
+        f"--policy.dtype={args.dtype}",
+        f"--policy.device={args.device}",
         f"--dataset.repo_id={REPO_ID}",
-        f"--dataset.root={dataset_root}",
-        f"--output_dir={output / 'train' / name}",
+        f"--dataset.root={root}",
+        f"--output_dir={output}",
         f"--steps={args.steps}",
         f"--batch_size={args.batch_size}",
         f"--save_freq={args.steps}",
-        f"--log_freq={max(1, args.steps // 10)}",
-        f"--policy.dtype={args.dtype}",
-        f"--policy.device={args.device}",
-        f"--policy.optimizer_lr={args.lr}",
+        f"--log_freq={max(1, args.steps // 20)}",
         f"--num_workers={args.num_workers}",
         "--wandb.enable=false",
-        # Tiny data, few steps: lighter regularisation than the paper's so it fits in minutes.
-        "--policy.conv_dropout=0.0",
-        "--policy.fc_dropout=0.1",
-        "--policy.branch_dropout=0.0",
     ]
     print("[demo] $ " + " ".join(command), flush=True)
     subprocess.run(command, check=True, env={**os.environ, "WANDB_MODE": "disabled"})
     return checkpoint
 
 
-def evaluate(checkpoint: Path, frames_per_command: int, seed: int) -> dict[str, dict[str, float]]:
-    """Mean predicted vs expert steering on held-out frames, per command."""
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+def evaluate(args: argparse.Namespace, agent: list[str], town: str, path: Path) -> dict:
+    if path.exists() and not args.retrain:
+        print(f"[demo] reusing {path}")
+        return json.loads(path.read_text())
+    from lerobot_cil.sim import benchmark
 
-    config = PreTrainedConfig.from_pretrained(checkpoint)
-    policy = get_policy_class(config.type).from_pretrained(checkpoint)
-    pre, post = make_pre_post_processors(config, pretrained_path=str(checkpoint))
-    results = {}
-    rng = np.random.default_rng(seed)
-    for command, name in enumerate(COMMAND_NAMES):
-        scenes = random_scenes(rng, frames_per_command, command=command)
-        with torch.inference_mode():
-            action = post(policy.select_action(pre(observation_batch(scenes))))
-        expert = torch.tensor([expert_action(s) for s in scenes])
-        results[name] = {
-            "predicted_steering": float(action[:, 0].mean()),
-            "expert_steering": float(expert[:, 0].mean()),
-            "steering_mae": float((action[:, 0] - expert[:, 0]).abs().mean()),
-            "throttle_mae": float((action[:, 1] - expert[:, 1]).abs().mean()),
-        }
-    return results
-
-
-def plot(results: dict[str, dict[str, dict[str, float]]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from lerobot_cil.synthetic import Scene, render
-
-    fig, (ax_frames, ax_bars) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [1, 1.4]})
-    strip = np.concatenate([render(Scene(0.2, c, 4.0, 0)) for c in range(len(COMMAND_NAMES))], axis=0)
-    ax_frames.imshow(strip)
-    ax_frames.set_yticks([44 + 88 * i for i in range(len(COMMAND_NAMES))], COMMAND_NAMES)
-    ax_frames.set_xticks([])
-    ax_frames.set_title("what the camera sees (one frame per command)")
-    x = np.arange(len(COMMAND_NAMES))
-    width = 0.27
-    first = next(iter(results.values()))
-    ax_bars.bar(
-        x - width, [first[c]["expert_steering"] for c in COMMAND_NAMES], width, label="expert", color="0.6"
-    )
-    for i, (model, per_command) in enumerate(results.items()):
-        values = [per_command[c]["predicted_steering"] for c in COMMAND_NAMES]
-        ax_bars.bar(x + i * width, values, width, label=model)
-    ax_bars.axhline(0, color="k", lw=0.5)
-    ax_bars.set_xticks(x, COMMAND_NAMES)
-    ax_bars.set_ylabel("mean steering (-1 left ... +1 right)")
-    ax_bars.set_title("held-out frames: does the policy obey the command?")
-    ax_bars.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    argv = [
+        f"--town={town}",
+        *agent,
+        f"--episodes_per_task={args.episodes_per_task}",
+        f"--tasks={args.tasks}",
+        "--weathers=train,test",
+        f"--seed={args.seed}",
+        f"--output={path}",
+    ]
+    if benchmark.main(argv) != 0:
+        raise RuntimeError(f"benchmark in {town} failed")
+    return json.loads(path.read_text())
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lerobot-cil demo", description=__doc__.splitlines()[0])
     parser.add_argument("--output", type=Path, default=Path("outputs/demo"))
-    parser.add_argument("--episodes", type=int, default=12)
-    parser.add_argument("--frames_per_episode", type=int, default=80)
-    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--episodes", type=int, default=24, help="expert episodes to record in town1")
+    parser.add_argument("--max_steps", type=int, default=600, help="frames per recorded episode at most")
+    parser.add_argument("--steps", type=int, default=1500, help="training steps")
     parser.add_argument("--batch_size", type=int, default=32)
-    parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--num_workers", type=int, default=1)
-    parser.add_argument("--frames_per_command", type=int, default=64)
-    parser.add_argument(
-        "--models", default="branched,non_conditional", help="comma-separated: " + ",".join(MODELS)
-    )
-    add_bool_flag(parser, "--retrain", "train again even if checkpoints exist")
+    parser.add_argument("--episodes_per_task", type=int, default=1, help="per task and weather split")
+    parser.add_argument("--tasks", default="straight,one_turn,navigation")
     parser.add_argument("--seed", type=int, default=0)
+    add_bool_flag(parser, "--retrain", "train and evaluate again even if outputs exist")
     args = parser.parse_args(argv)
-    models = [m for m in args.models.split(",") if m]
-    unknown = [m for m in models if m not in MODELS]
-    if unknown:
-        parser.error(f"unknown model(s) {unknown}; choose from {list(MODELS)}")
 
-    output: Path = args.output
-    dataset_root = output / "dataset"
-    if not (dataset_root / "meta" / "info.json").exists():
-        shutil.rmtree(dataset_root, ignore_errors=True)
-        write_command_following_dataset(
-            dataset_root, REPO_ID, args.episodes, args.frames_per_episode, seed=args.seed
+    out: Path = args.output
+    dataset = out / "dataset"
+    collect(args, dataset)
+    checkpoint = train(args, dataset, out / "train")
+    results = {}
+    for town in ("town1", "town2"):
+        results[f"branched {town}"] = evaluate(
+            args, [f"--policy.path={checkpoint}"], town, out / f"branched_{town}.json"
         )
-    else:
-        print(f"[demo] reusing the dataset at {dataset_root}")
+        results[f"expert {town}"] = evaluate(args, ["--expert"], town, out / f"expert_{town}.json")
 
-    results = {
-        m: evaluate(train(m, dataset_root, output, args), args.frames_per_command, args.seed + 1)
-        for m in models
-    }
-
-    print("\nSteering on held-out frames (mean over frames; expert in brackets)")
-    print(f"{'command':<10}" + "".join(f"{m:>22}" for m in models))
-    for command in COMMAND_NAMES:
-        cells = [
-            f"{results[m][command]['predicted_steering']:+.2f} [{results[m][command]['expert_steering']:+.2f}]"
-            for m in models
-        ]
-        print(f"{command:<10}" + "".join(f"{c:>22}" for c in cells))
-    for m in models:
-        mae = np.mean([results[m][c]["steering_mae"] for c in COMMAND_NAMES])
-        print(f"{m}: mean absolute steering error {mae:.3f}")
-    (output / "command_following.json").write_text(json.dumps(results, indent=2))
-    plot(results, output / "command_following.png")
-    print(f"\n[demo] wrote {output / 'command_following.json'} and {output / 'command_following.png'}")
+    print("\nSuccess rate (all tasks), CoRL2017-style routes; training / held-out weathers")
+    print(f"{'agent':<18}{'train weathers':>16}{'held-out':>12}{'km driven':>12}")
+    summary = {}
+    for name, result in results.items():
+        by_split = result["results"]
+        row = {
+            split: by_split[split]["all"]["success_rate"] for split in ("train", "test") if split in by_split
+        }
+        km = sum(by_split[split]["all"]["km_driven"] for split in by_split)
+        summary[name] = {"success_rate": row, "km_driven": km, "map": result["map"]}
+        print(
+            f"{name:<18}{row.get('train', float('nan')):>15.0f}%{row.get('test', float('nan')):>11.0f}%{km:>12.2f}"
+        )
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(f"\n[demo] maps of the routes driven: {out}/branched_town1.png, {out}/branched_town2.png")
+    print(f"[demo] summary: {out / 'summary.json'}")
     return 0

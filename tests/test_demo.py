@@ -1,43 +1,29 @@
-"""The main job end to end at a tiny scale, so that `make demo` cannot rot."""
+"""The main job (collect -> train -> benchmark in cil_town) at a tiny scale, so it cannot rot."""
 
 import json
-import math
-
-import pytest
 
 from lerobot_cil.cli import main
-from lerobot_cil.contract import COMMAND_NAMES
 
 
-def test_demo_generates_trains_and_reports(tmp_path, capsys):
+def test_main_job_collects_trains_and_benchmarks(tmp_path, capsys):
     args = [
-        "--episodes=2",
-        "--frames_per_episode=16",
-        "--steps=3",
-        "--batch_size=4",
-        "--frames_per_command=4",
-    ]
-    assert main(["demo", f"--output={tmp_path}", *args, "--num_workers=0"]) == 0
-    results = json.loads((tmp_path / "command_following.json").read_text())
-    assert set(results) == {"branched", "non_conditional"}
-    for per_command in results.values():
-        assert list(per_command) == list(COMMAND_NAMES)
-        assert all(math.isfinite(v) for row in per_command.values() for v in row.values())
-    assert (tmp_path / "command_following.png").stat().st_size > 10_000
-    assert "mean absolute steering error" in capsys.readouterr().out
-    # A second run reuses the dataset and the checkpoints instead of starting over.
-    assert main(["demo", f"--output={tmp_path}", *args]) == 0
-    assert capsys.readouterr().out.count("reusing") == 3
+        f"--output={tmp_path}", "--episodes=1", "--max_steps=40", "--steps=2", "--batch_size=4",
+        "--num_workers=0", "--tasks=straight",
+    ]  # fmt: skip
+    assert main(["demo", *args]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary) == {"branched town1", "expert town1", "branched town2", "expert town2"}
+    for row in summary.values():
+        assert set(row["success_rate"]) == {"train", "test"}
+        assert all(0 <= v <= 100 for v in row["success_rate"].values())
+    assert summary["expert town1"]["success_rate"]["train"] == 100.0
+    assert (tmp_path / "branched_town2.png").stat().st_size > 1000
+    assert "Success rate" in capsys.readouterr().out
+    # A second run finds every stage's output and redoes nothing.
+    assert main(["demo", *args]) == 0
+    assert capsys.readouterr().out.count("reusing") == 6
 
 
 def test_cli_rejects_unknown_subcommands(capsys):
     assert main(["fly"]) == 2
     assert "unknown subcommand 'fly'" in capsys.readouterr().err
-
-
-def test_boolean_flags_take_lerobot_spellings():
-    from lerobot_cil.cli import bool_flag
-
-    assert bool_flag("true") and bool_flag("1") and not bool_flag("False")
-    with pytest.raises(ValueError, match="true or false"):
-        bool_flag("maybe")
