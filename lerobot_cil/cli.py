@@ -37,6 +37,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.sim.benchmark",
         "CoRL2017-style driving benchmark in cil_town (a policy or --expert)",
     ),
+    "reproduce": (
+        "lerobot_cil.reproduce",
+        "the paper's Table 1: collect, train every row with lerobot-train, benchmark, report",
+    ),
     "sim-throughput": (
         "lerobot_cil.sim.throughput",
         "measure the simulator's steps/s (render, physics, expert)",

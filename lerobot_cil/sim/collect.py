@@ -7,6 +7,8 @@ Each episode drives a random planned route under a training weather with other c
 The paper's noise injection: on `noise_fraction` of the time a triangular steering perturbation
 is added to what the car receives; the dataset's action is always the expert's own (corrective)
 control, and the perturbation is kept in the separate column `noise.steering`.
+`--goal_columns=true` adds `goal.x`, `goal.y` to `observation.state` (the goal in the car's
+frame, metres) for the goal-conditional baseline; other policies ignore those columns.
 """
 
 import argparse
@@ -18,6 +20,7 @@ from tqdm import tqdm
 from lerobot_cil.contract import ACTION_KEY, CAMERA_NAMES, STATE_KEY, image_key
 from lerobot_cil.dataset import contract_features, create_dataset
 from lerobot_cil.noise import TriangularNoiseConfig, TriangularSteeringNoise
+from lerobot_cil.sim.env import GOAL_COLUMNS, goal_in_car_frame
 from lerobot_cil.sim.expert import Expert
 from lerobot_cil.sim.town import TOWNS, make_town
 from lerobot_cil.sim.weather import weather, weather_names
@@ -44,6 +47,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--image_height", type=int, default=88)
     parser.add_argument("--image_width", type=int, default=200)
     parser.add_argument("--video", default="true", choices=["true", "false"], help="AV1 video or PNG images")
+    parser.add_argument(
+        "--goal_columns",
+        default="false",
+        choices=["true", "false"],
+        help="also record goal.x, goal.y (goal in the car's frame) in observation.state",
+    )
     args = parser.parse_args(argv)
     if args.town not in TOWNS:
         parser.error(f"unknown --town={args.town}; choose from {', '.join(TOWNS)}")
@@ -79,12 +88,13 @@ def collect(
     image_size: tuple[int, int] = (88, 200),
     use_videos: bool = True,
     town_overrides: dict | None = None,
+    goal_columns: bool = False,
 ):
     """Writes the dataset and returns it (finalized)."""
     from lerobot_cil.sim.render import TownRenderer
 
     world = make_town(town, **(town_overrides or {}))
-    features = contract_features(cameras, image_size, use_videos)
+    features = contract_features(cameras, image_size, use_videos, GOAL_COLUMNS if goal_columns else ())
     features[NOISE_KEY] = {"dtype": "float32", "shape": (1,), "names": [NOISE_KEY]}
     dataset = create_dataset(repo_id, root, fps, features, robot_type="cil_town", use_videos=use_videos)
     renderer = TownRenderer(world, cameras, image_size)
@@ -111,6 +121,9 @@ def collect(
             perturbation = noise.step(sim.dt)
             frame = {image_key(c): frames[c] for c in cameras}
             frame[STATE_KEY] = np.array([s.speed, sim.command], dtype=np.float32)
+            if goal_columns:
+                goal = goal_in_car_frame(s.x, s.y, s.yaw, route.goal)
+                frame[STATE_KEY] = np.concatenate([frame[STATE_KEY], goal])
             frame[ACTION_KEY] = np.array(
                 [steering, throttle], dtype=np.float32
             )  # the expert's, never the noise
@@ -148,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             args.camera_list,
             (args.image_height, args.image_width),
             args.video == "true",
+            goal_columns=args.goal_columns == "true",
         )
     except FileExistsError as e:
         print(f"lerobot-cil collect: {e}")

@@ -28,6 +28,7 @@ class CilTownEnvConfig(EnvConfig):
     observation_height: int = 88
     observation_width: int = 200
     terminate_on_collision: bool = False
+    goal_in_state: bool = False  # agent_pos += (goal.x, goal.y), for goal-conditional policies
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -41,7 +42,7 @@ class CilTownEnvConfig(EnvConfig):
         shape = (self.observation_height, self.observation_width, 3)
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(2,)),
-            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(2,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(4 if self.goal_in_state else 2,)),
             **{f"pixels/{c}": PolicyFeature(type=FeatureType.VISUAL, shape=shape) for c in cameras},
         }
         self.features_map = {
@@ -67,6 +68,7 @@ class CilTownEnvConfig(EnvConfig):
             "fps": self.fps,
             "episode_length": self.episode_length,
             "terminate_on_collision": self.terminate_on_collision,
+            "goal_in_state": self.goal_in_state,
         }
 
     def create_envs(

@@ -3,7 +3,9 @@
 Observations follow LeRobot's env layout, so stock `lerobot-eval` maps them onto the dataset
 contract: `pixels/<camera>` becomes `observation.images.<camera>` and `agent_pos` (speed.vel,
 command.pos) becomes `observation.state`. Actions are (steering.pos, throttle.pos) in [-1, 1].
-`info["is_success"]` is true once the car is within 2 m of the goal.
+`info["is_success"]` is true once the car is within 2 m of the goal. With `goal_in_state`,
+`agent_pos` also holds the goal vector (`goal.x`, `goal.y`), as `lerobot-cil collect
+--goal_columns=true` records it, for the goal-conditional baseline of the paper's Table 1.
 """
 
 from typing import Any, ClassVar
@@ -18,6 +20,19 @@ from lerobot_cil.sim.world import TASKS, Simulation, task_route
 
 DYNAMIC_VEHICLES = 15  # other cars in the dynamic-obstacles task
 DYNAMIC_PEDESTRIANS = 25  # and pedestrians
+# State columns of the goal-conditional baseline: the goal in the car's frame, metres.
+GOAL_COLUMNS = ("goal.x", "goal.y")
+
+
+def goal_in_car_frame(x: float, y: float, yaw: float, goal: np.ndarray) -> np.ndarray:
+    """The goal relative to the car, in the car's own frame: x forward, y to the left (metres).
+
+    The paper's goal-conditional baseline gets "a vector pointing to the goal, in the car's
+    coordinate system"; collect and the environment both compute it here so they agree.
+    """
+    dx, dy = float(goal[0]) - x, float(goal[1]) - y
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([c * dx + s * dy, -s * dx + c * dy], dtype=np.float32)
 
 
 class CilTownEnv(gym.Env):
@@ -35,6 +50,7 @@ class CilTownEnv(gym.Env):
         fps: int = 10,
         episode_length: int = 1500,
         terminate_on_collision: bool = False,
+        goal_in_state: bool = False,
         town_overrides: dict[str, Any] | None = None,
     ):
         super().__init__()
@@ -56,13 +72,14 @@ class CilTownEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": fps}
         self._max_episode_steps = episode_length  # read by lerobot-eval
         self.terminate_on_collision = terminate_on_collision
+        self.goal_in_state = goal_in_state
         h, w = self.image_size
         self.observation_space = gym.spaces.Dict(
             {
                 "pixels": gym.spaces.Dict(
                     {c: gym.spaces.Box(0, 255, (h, w, 3), dtype=np.uint8) for c in self.cameras}
                 ),
-                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32),
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (4 if goal_in_state else 2,), dtype=np.float32),
             }
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
@@ -78,6 +95,8 @@ class CilTownEnv(gym.Env):
         s = self.sim.ego.state
         self._frames = self._renderer.render(s.x, s.y, s.yaw)
         state = np.array([s.speed, self.sim.command], dtype=np.float32)
+        if self.goal_in_state:  # the goal stays put when the planner replans
+            state = np.concatenate([state, goal_in_car_frame(s.x, s.y, s.yaw, self.sim.route.goal)])
         return {"pixels": dict(self._frames), "agent_pos": state}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

@@ -1,0 +1,579 @@
+"""`lerobot-cil reproduce`: the paper's Table 1 in `cil_town`, from data collection to the table.
+
+    lerobot-cil reproduce --profile=quick --output=outputs/reproduce_quick
+    lerobot-cil reproduce --profile=full --output=outputs/reproduce [--rows=branched,no_noise]
+
+Stages, each skipped when its output is already there (so a stopped run resumes):
+
+1. collect the training datasets of `recipes/collect.json` in town1 under the training weathers
+   (`DIR/data/<name>`, written under a temporary name and renamed when complete);
+2. train every row with the stock `lerobot-train` console script in a subprocess:
+   `--config_path=recipes/<row>.json` plus the profile's steps, batch size and dataset root
+   (`DIR/train/<row>`, log in `DIR/train/<row>.log`; a stopped row resumes from its last
+   checkpoint with the stock `lerobot-train --resume=true`, or starts again if it has none);
+3. benchmark every row, and the scripted expert as the ceiling, in town1 and town2 on the same
+   start-goal pairs (`DIR/bench/<row>/<town>.json` in `lerobot-cil benchmark`'s layout, with a
+   map of the routes driven next to it);
+4. write `DIR/table.md` (Table-1-style, next to the paper's numbers), `DIR/results.json`,
+   `DIR/success.png`, `DIR/training.png` and `DIR/map.png` (routes driven by the branched model).
+
+Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment above it):
+
+- `tiny`: seconds per row (12 frames, 2 steps, one 10 m route per town driven at 2 fps);
+  checks that the pipeline runs, says nothing about driving.
+- `quick`: a 2-core CPU in about 35 minutes at most; far below the paper's scale (5 k frames,
+  300 steps of batch 32, 4 one-turn routes per town), so expect the ordering of the rows to be
+  noisy and the success rates low.
+- `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps),
+  7 x 100 k steps of batch 120, 50 navigation routes with traffic per town and row. Duration,
+  from the figures measured on CPU: collection 3 x 72 k frames at ~50 frames/s ≈ 72 min;
+  benchmark 7 policies x 2 towns x 50 routes of ~500 (reached) to ~1300 (timed out) steps at
+  ~25 steps/s (rendering is on the CPU) ≈ 4 to 10 h; training 7 x 100 k steps at the GPU's step
+  rate (at 10 steps/s, 20 h; measure yours with `lerobot-cil throughput`). About a day or two
+  in total. Rows can train on several GPUs at once with `--rows` (one process per GPU, same
+  `--output`) once a first run has collected the data.
+"""
+
+import argparse
+import json
+import logging
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from lerobot_cil.contract import COMMAND_COLUMN, SPEED_COLUMN
+from lerobot_cil.sim.env import GOAL_COLUMNS, goal_in_car_frame
+
+log = logging.getLogger("lerobot_cil.reproduce")
+
+RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+# The rows of the paper's Table 1, in its order; each has recipes/<row>.json.
+ROWS = (
+    "non_conditional",
+    "goal_conditional",
+    "branched",
+    "command_input",
+    "no_noise",
+    "no_augmentation",
+    "shallow",
+)
+TOWNS = ("town1", "town2")
+EXPERT = "expert"
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    rows: tuple[str, ...]  # default rows (--rows overrides)
+    # collection (overrides recipes/collect.json)
+    episodes: int
+    max_steps: int  # frames per collected episode at most
+    cameras: str
+    video: bool
+    vehicles: int
+    pedestrians: int
+    # training (overrides recipes/<row>.json)
+    steps: int
+    batch_size: int
+    num_workers: int
+    log_freq: int
+    save_freq: int | None  # None: one checkpoint, at the end
+    # benchmark
+    tasks: tuple[str, ...]
+    weathers: tuple[str, ...]
+    episodes_per_task: int
+    short_route_m: float | None = None  # cut every route to its first metres (tiny only)
+    bench_fps: int = 10  # control rate of the benchmark (the datasets' 10 fps but in tiny)
+    train_args: tuple[str, ...] = field(default_factory=tuple)
+
+
+# `quick` (2-core CPU, well under an hour), by arithmetic from measured figures: collection runs
+# at ~50 frames/s with 3 cameras, training at 0.25-0.4 s per step of batch 32 (bfloat16), the
+# policy benchmark at ~25 steps/s (40 ms per step).
+# - data: 3 datasets (town1, the same plus goal columns, no noise) x 16 episodes x <= 300 frames
+#   (random routes average ~450 frames, so most are cut at 300) = <= 4 800 frames each,
+#   <= 3 x 96 s = 4.8 min;
+# - training: 7 rows x 300 steps x 0.25-0.4 s = 9-14 min, plus ~20 s of start-up per run (2.3 min);
+#   300 x 32 = 9 600 samples, two passes over the data;
+# - benchmark: one_turn (a single intersection: the cheapest task where the command matters;
+#   navigation routes here are ~330 m, timeout ~1 300 steps, too long) under the training
+#   weathers, 4 routes per town: timeout ~340 steps = ~14 s per route at worst, 7 rows x 2 towns
+#   x 4 x 14 s = 13 min (the expert needs no rendering: seconds);
+# total <= ~35 min (every route timing out), ~29 min at the faster training rate.
+PROFILES: dict[str, Profile] = {
+    "tiny": Profile(
+        "tiny",
+        rows=("branched", "goal_conditional"),
+        episodes=1,
+        max_steps=12,
+        cameras="center",
+        video=False,
+        vehicles=2,
+        pedestrians=0,
+        steps=2,
+        batch_size=4,
+        num_workers=0,
+        log_freq=1,
+        save_freq=None,
+        tasks=("straight",),
+        weathers=("train",),
+        episodes_per_task=1,
+        # Few policy calls: a 10 m route times out after 13.6 s (the CoRL2017 rule), which at
+        # 2 fps is 28 steps, where a full straight route at 10 fps takes up to ~390.
+        short_route_m=10.0,
+        bench_fps=2,
+    ),
+    "quick": Profile(
+        "quick",
+        rows=ROWS,
+        episodes=16,
+        max_steps=300,
+        cameras="center,left,right",
+        video=True,
+        vehicles=15,
+        pedestrians=20,
+        steps=300,
+        batch_size=32,
+        num_workers=2,
+        log_freq=10,
+        save_freq=None,
+        tasks=("one_turn",),
+        weathers=("train",),
+        episodes_per_task=4,
+    ),
+    "full": Profile(
+        "full",
+        rows=ROWS,
+        episodes=160,
+        max_steps=1200,
+        cameras="center,left,right",
+        video=True,
+        vehicles=15,
+        pedestrians=20,
+        steps=100_000,
+        batch_size=120,
+        num_workers=8,
+        log_freq=200,
+        save_freq=10_000,  # a stopped row resumes from its last checkpoint
+        # The paper: 50 start-goal pairs per town, in towns with traffic.
+        tasks=("navigation_dynamic",),
+        weathers=("train",),
+        episodes_per_task=50,
+    ),
+}
+
+
+# --- stage 1: data ------------------------------------------------------------------------------
+
+
+def collect_specs() -> dict[str, dict]:
+    """recipes/collect.json: {name: lerobot-cil collect settings}."""
+    data = json.loads((RECIPES / "collect.json").read_text())
+    return {d["name"]: d for d in data["datasets"]}
+
+
+def recipe(row: str) -> dict:
+    return json.loads((RECIPES / f"{row}.json").read_text())
+
+
+def dataset_of(row: str) -> dict:
+    """The collect settings of the dataset the row's recipe trains on (matched by repo_id)."""
+    repo_id = recipe(row)["dataset"]["repo_id"]
+    for spec in collect_specs().values():
+        if spec["repo_id"] == repo_id:
+            return spec
+    raise ValueError(f"recipes/{row}.json trains on {repo_id}, which recipes/collect.json does not define")
+
+
+def collect_argv(spec: dict, profile: Profile, root: Path) -> list[str]:
+    """`lerobot-cil collect` flags: recipes/collect.json with the profile's sizes."""
+    settings = {
+        **{k: v for k, v in spec.items() if k not in ("name", "root", "repo_id")},
+        "episodes": profile.episodes,
+        "max_steps": profile.max_steps,
+        "cameras": profile.cameras,
+        "video": profile.video,
+        "vehicles": profile.vehicles,
+        "pedestrians": profile.pedestrians,
+    }
+    argv = [f"--repo_id={spec['repo_id']}", f"--root={root}"]
+    return argv + [f"--{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in settings.items()]
+
+
+def collect_stage(spec: dict, profile: Profile, root: Path) -> None:
+    from lerobot_cil.sim import collect
+
+    if root.exists():
+        log.info("data %s: reusing %s", spec["name"], root)
+        return
+    # A stopped collection leaves only the temporary folder, which is discarded: `root` exists
+    # only once the dataset is finalized.
+    partial = root.with_name(root.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    argv = collect_argv(spec, profile, partial)
+    log.info("data %s: lerobot-cil collect %s", spec["name"], " ".join(argv))
+    if collect.main(argv) != 0:
+        raise RuntimeError(f"collect failed for {spec['name']}")
+    partial.rename(root)
+
+
+# --- stage 2: training ----------------------------------------------------------------------------
+
+
+def lerobot_train_script() -> str:
+    beside = Path(sys.executable).with_name("lerobot-train")
+    return str(beside) if beside.exists() else (shutil.which("lerobot-train") or "lerobot-train")
+
+
+def checkpoint_of(run: Path) -> Path:
+    return run / "checkpoints" / "last" / "pretrained_model"
+
+
+def trained_steps(run: Path) -> int:
+    state = run / "checkpoints" / "last" / "training_state" / "training_step.json"
+    try:
+        return int(json.loads(state.read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def train_stage(row: str, profile: Profile, data_root: Path, run: Path) -> None:
+    done = trained_steps(run)
+    has_model = (checkpoint_of(run) / "model.safetensors").exists()
+    if done >= profile.steps and has_model:
+        log.info("train %s: done (%d steps in %s)", row, profile.steps, run)
+        return
+    logfile = run.with_suffix(".log")
+    if done > 0 and has_model:
+        # Stock resume: the checkpoint's own train_config.json holds the steps, data and paths.
+        log.info("train %s: resuming at step %d of %d", row, done, profile.steps)
+        config = checkpoint_of(run) / "train_config.json"
+        command = [lerobot_train_script(), f"--config_path={config}", "--resume=true"]
+        mode = "a"
+    else:
+        # lerobot-train refuses an existing output_dir; a run without a checkpoint starts again.
+        shutil.rmtree(run, ignore_errors=True)
+        run.parent.mkdir(parents=True, exist_ok=True)
+        command = [
+            lerobot_train_script(),
+            f"--config_path={RECIPES / f'{row}.json'}",
+            f"--dataset.root={data_root}",
+            f"--output_dir={run}",
+            f"--steps={profile.steps}",
+            f"--batch_size={profile.batch_size}",
+            f"--num_workers={profile.num_workers}",
+            # The final checkpoint (training_step.json == steps) marks a finished row.
+            f"--save_freq={profile.save_freq or profile.steps}",
+            f"--log_freq={profile.log_freq}",
+            *profile.train_args,
+        ]
+        mode = "w"
+    log.info("train %s: %s", row, " ".join(command))
+    env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1"}
+    bar = tqdm(total=profile.steps, initial=done if mode == "a" else 0, desc=f"Training {row}", unit="step")
+    with logfile.open(mode) as out:
+        process = subprocess.Popen(
+            command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, bufsize=1
+        )
+        assert process.stdout is not None
+        for line in process.stdout:
+            out.write(line)
+            point = parse_loss_line(line)
+            if point is not None:
+                bar.update(max(0, min(point[0], profile.steps) - bar.n))
+                bar.set_postfix(loss=f"{point[1]:.3f}")
+        rc = process.wait()
+    bar.close()
+    if rc != 0:
+        tail = "".join(logfile.read_text().splitlines(keepends=True)[-30:])
+        raise RuntimeError(f"lerobot-train failed for {row} (exit {rc}); end of {logfile}:\n{tail}")
+
+
+_LOSS_LINE = re.compile(r"step:(\S+)\s.*?(?<![\w.])loss:([-+0-9.eE]+|nan|inf)")
+_SUFFIX = {"": 1, "K": 1e3, "M": 1e6, "B": 1e9}
+
+
+def parse_loss_line(line: str) -> tuple[int, float] | None:
+    """(step, loss) from one of lerobot-train's `step:1K smpl:... loss:0.123 ...` log lines."""
+    match = _LOSS_LINE.search(line)
+    if match is None:
+        return None
+    number = re.fullmatch(r"([0-9.]+)([KMB]?)", match.group(1))
+    if number is None:
+        return None
+    # lerobot prints big numbers rounded (`12K`): good enough for a curve.
+    return int(float(number.group(1)) * _SUFFIX[number.group(2)]), float(match.group(2))
+
+
+def training_curve(logfile: Path) -> list[tuple[int, float]]:
+    if not logfile.exists():
+        return []
+    points = [parse_loss_line(line) for line in logfile.read_text().splitlines()]
+    return [p for p in points if p is not None]
+
+
+# --- stage 3: benchmark ---------------------------------------------------------------------------
+
+
+class StateDriver:
+    """A policy checkpoint driving in the benchmark, with `observation.state` built from the
+    checkpoint's own column names: speed, command and, for the goal-conditional row, the goal in
+    the car's frame. (The benchmark's own `PolicyDriver` sends [speed, command] only.)"""
+
+    def __init__(self, path: Path, device: str = "cpu", dtype: str | None = "float32"):
+        from lerobot_cil.sim.benchmark import PolicyDriver
+
+        self._inner = PolicyDriver(str(path), device)
+        if dtype is not None:
+            # bfloat16 autocast speeds up training batches, but at batch 1 on a CPU it measured
+            # slower here (87 vs 15 ms per call); the weights are float32 either way.
+            self._inner.policy.config.dtype = dtype
+        self.cameras = self._inner.cameras
+        self.state_names = list(self._inner.policy.config.state_names or [SPEED_COLUMN, COMMAND_COLUMN])
+        unknown = [n for n in self.state_names if n not in (SPEED_COLUMN, COMMAND_COLUMN, *GOAL_COLUMNS)]
+        if unknown:
+            raise ValueError(
+                f"{path} was trained on state columns {unknown} that the benchmark cannot provide"
+            )
+        self.goal = np.zeros(2)
+        self.pose = (0.0, 0.0, 0.0)  # set by _PoseTap before each frame
+
+    def reset(self) -> None:
+        self._inner.reset()
+
+    def act(self, frames: dict[str, np.ndarray], speed: float, command: int) -> tuple[float, float]:
+        torch = self._inner.torch
+        values = {SPEED_COLUMN: speed, COMMAND_COLUMN: float(command)}
+        values.update(zip(GOAL_COLUMNS, goal_in_car_frame(*self.pose, self.goal).tolist(), strict=True))
+        observation = {
+            f"observation.images.{c}": torch.from_numpy(frames[c]).permute(2, 0, 1)[None].float() / 255.0
+            for c in self.cameras
+        }
+        observation["observation.state"] = torch.tensor(
+            [[values[n] for n in self.state_names]], dtype=torch.float32
+        )
+        with torch.inference_mode():
+            action = self._inner.post(self._inner.policy.select_action(self._inner.pre(observation)))
+        a = action.reshape(-1).float().cpu().numpy()
+        return float(a[0]), float(a[1])
+
+
+class _PoseTap:
+    """The renderer, telling the driver where the car is (run_episode passes it only the frames)."""
+
+    def __init__(self, renderer, driver: StateDriver):
+        self._renderer, self._driver = renderer, driver
+
+    def render(self, x: float, y: float, yaw: float) -> dict[str, np.ndarray]:
+        self._driver.pose = (x, y, yaw)
+        return self._renderer.render(x, y, yaw)
+
+    def __getattr__(self, name: str):
+        return getattr(self._renderer, name)
+
+
+def benchmark_plan(
+    town, tasks: tuple[str, ...], episodes_per_task: int, seed: int, splits: tuple[str, ...]
+) -> list[tuple]:
+    """(task, route, weather, split, episode seed) per episode, drawn exactly as
+    `lerobot_cil.sim.benchmark.benchmark` draws them, so every agent drives the same pairs."""
+    from lerobot_cil.sim.weather import weather_names
+    from lerobot_cil.sim.world import task_route
+
+    plan = []
+    for t, task in enumerate(tasks):
+        rng = np.random.default_rng([seed, t])
+        routes = [task_route(town, task, rng) for _ in range(episodes_per_task)]
+        for split in splits:
+            names = weather_names(split)
+            for k, route in enumerate(routes):
+                plan.append((task, route, names[k % len(names)], split, seed * 100_003 + k))
+    return plan
+
+
+def shorten(town, route, metres: float):
+    """The first `metres` of the route's first lane (the tiny profile's short episodes)."""
+    from lerobot_cil.sim.planner import route_from_roads
+
+    lane = town.lanes[route.roads[0]]
+    return route_from_roads(town, route.roads[:1], 1.0, min(1.0 + metres, lane.length - 0.5))
+
+
+def benchmark_agent(
+    town_name: str,
+    checkpoint: Path | None,
+    profile: Profile,
+    output: Path,
+    device: str,
+    seed: int = 0,
+    dtype: str | None = "float32",
+) -> dict:
+    """Drives the profile's routes with a checkpoint (or the expert when None); writes the JSON
+    in `lerobot-cil benchmark`'s layout and the map of the routes next to it."""
+    from lerobot_cil.sim.benchmark import draw_map, run_episode, summarize
+    from lerobot_cil.sim.town import make_town
+
+    town = make_town(town_name)
+    driver, renderer = None, None
+    if checkpoint is not None:
+        from lerobot_cil.sim.render import TownRenderer
+
+        driver = StateDriver(checkpoint, device, dtype)
+        renderer = _PoseTap(TownRenderer(town, tuple(driver.cameras)), driver)
+    plan = benchmark_plan(town, profile.tasks, profile.episodes_per_task, seed, profile.weathers)
+    episodes = []
+    for task, route, weather_name, split, episode_seed in tqdm(
+        plan, desc=f"Benchmark {output.parent.name} in {town_name}", unit="episode"
+    ):
+        if profile.short_route_m is not None:
+            route = shorten(town, route, profile.short_route_m)
+        if driver is not None:
+            driver.goal = route.goal
+        episodes.append(
+            run_episode(
+                town, task, route, weather_name, split, episode_seed, driver, renderer, profile.bench_fps
+            )
+        )
+    if renderer is not None:
+        renderer.close()
+    map_path = output.with_suffix(".png")
+    result = {
+        "town": town_name,
+        "agent": EXPERT if checkpoint is None else str(checkpoint),
+        "episodes_per_task": profile.episodes_per_task,
+        "seed": seed,
+        "tasks": list(profile.tasks),
+        "weathers": list(profile.weathers),
+        "results": summarize(episodes),
+        "map": str(map_path),
+        "episodes": [
+            {
+                "task": e.task,
+                "weather": e.weather,
+                "split": e.split,
+                "success": e.success,
+                "route_length_m": e.route_length,
+                "distance_m": e.distance,
+                "time_s": e.time,
+                "infractions": e.infractions,
+                "replans": e.replans,
+            }
+            for e in episodes
+        ],
+    }
+    output.parent.mkdir(parents=True, exist_ok=True)
+    draw_map(town, episodes, map_path)
+    partial = output.with_name(f"{output.name}.{os.getpid()}.partial")
+    partial.write_text(json.dumps(result, indent=2))
+    partial.replace(output)  # the JSON appears only once complete: the marker of a finished stage
+    return result
+
+
+# --- the command ----------------------------------------------------------------------------------
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="lerobot-cil reproduce", description=__doc__.split("\n")[0])
+    parser.add_argument(
+        "--profile",
+        default="quick",
+        choices=list(PROFILES),
+        help="tiny: the test's seconds; quick: a 2-core CPU, <= ~35 min; full: the paper's scale, a GPU",
+    )
+    parser.add_argument("--output", required=True, help="folder for data, runs, results (reused to resume)")
+    parser.add_argument("--rows", default=None, help=f"comma-separated, from {','.join(ROWS)}")
+    parser.add_argument("--device", default="auto", help="benchmark device: auto, cpu, cuda, ...")
+    parser.add_argument("--seed", type=int, default=0, help="benchmark start-goal pairs")
+    parser.add_argument(
+        "--benchmark_dtype",
+        default="float32",
+        choices=["float32", "bfloat16", "checkpoint"],
+        help="inference precision in the benchmark ('checkpoint': as trained)",
+    )
+    args = parser.parse_args(argv)
+    profile = PROFILES[args.profile]
+    rows = profile.rows if args.rows is None else tuple(r.strip() for r in args.rows.split(",") if r.strip())
+    bad = [r for r in rows if r not in ROWS]
+    if bad or not rows:
+        parser.error(f"unknown --rows {bad}; choose from {', '.join(ROWS)}")
+    args.row_list = tuple(r for r in ROWS if r in rows)  # the paper's order
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lerobot_cil.reproduce_report import write_report
+
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    profile = PROFILES[args.profile]
+    out = Path(args.output).resolve()  # absolute: checkpoints' train_config.json must resume from anywhere
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = out / "profile.json"
+    if stamp.exists() and json.loads(stamp.read_text()).get("name") != profile.name:
+        print(
+            f"lerobot-cil reproduce: {out} holds a run of profile "
+            f"{json.loads(stamp.read_text()).get('name')!r}; use another --output for {profile.name!r}",
+            file=sys.stderr,
+        )
+        return 2
+    stamp.write_text(json.dumps(asdict(profile), indent=2))
+    device = args.device
+    if device == "auto":
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+
+    # Wall time per stage, added up over resumed runs (for RESULTS.md).
+    timings_path = out / "timings.json"
+    timings: dict[str, float] = json.loads(timings_path.read_text()) if timings_path.exists() else {}
+
+    def timed(key: str, fn: Callable[..., object], *a: object) -> None:
+        t = time.monotonic()
+        fn(*a)
+        timings[key] = timings.get(key, 0.0) + time.monotonic() - t
+        timings_path.write_text(json.dumps(timings, indent=2))
+
+    try:
+        run_stages(out, profile, args, device, timed)
+    except RuntimeError as e:  # a failed collect or lerobot-train: say which, keep what is done
+        print(f"lerobot-cil reproduce: {e}", file=sys.stderr)
+        return 1
+    # Every row benchmarked in this folder, also by earlier runs with other --rows.
+    rows = tuple(r for r in ROWS if r in args.row_list or (out / "bench" / r / f"{TOWNS[0]}.json").exists())
+    table = write_report(out, profile, rows, timings)
+    print(table)
+    print(f"\nwrote {out / 'table.md'}, results.json, success.png, training.png, map.png")
+    return 0
+
+
+def run_stages(
+    out: Path, profile: Profile, args: argparse.Namespace, device: str, timed: Callable[..., None]
+) -> None:
+    datasets = {r: dataset_of(r) for r in args.row_list}
+    for spec in {s["name"]: s for s in datasets.values()}.values():
+        timed("collect", collect_stage, spec, profile, out / "data" / spec["name"])
+    for row in args.row_list:
+        data_root = out / "data" / datasets[row]["name"]
+        timed("train", train_stage, row, profile, data_root, out / "train" / row)
+    dtype = None if args.benchmark_dtype == "checkpoint" else args.benchmark_dtype
+    for agent in (EXPERT, *args.row_list):
+        for town in TOWNS:
+            target = out / "bench" / agent / f"{town}.json"
+            if target.exists():
+                log.info("benchmark %s in %s: done (%s)", agent, town, target)
+                continue
+            checkpoint = None if agent == EXPERT else checkpoint_of(out / "train" / agent)
+            timed("benchmark", benchmark_agent, town, checkpoint, profile, target, device, args.seed, dtype)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

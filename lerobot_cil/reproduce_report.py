@@ -1,0 +1,226 @@
+"""The report of `lerobot-cil reproduce`: Table-1-style markdown, the JSON behind it, and plots.
+
+Everything is read back from the stage outputs in the run folder, so the report can be rebuilt
+at any time without running anything again.
+"""
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# The paper's Table 1 (Codevilla et al., ICRA 2018): success rate % in Town 1 / Town 2, then
+# km per infraction in Town 1 / Town 2. CARLA, 50 start-goal pairs at least 1 km apart per town.
+PAPER: dict[str, tuple[float, float, float, float]] = {
+    "non_conditional": (20, 26, 5.76, 0.89),
+    "goal_conditional": (24, 30, 1.87, 1.22),
+    "branched": (88, 64, 2.34, 1.18),
+    "command_input": (78, 52, 3.97, 1.30),
+    "no_noise": (56, 22, 1.31, 0.54),
+    "no_augmentation": (80, 0, 4.03, 0.36),
+    "shallow": (46, 14, 0.96, 0.42),
+}
+LABELS = {
+    "non_conditional": "Non-conditional",
+    "goal_conditional": "Goal-conditional",
+    "branched": "Ours branched",
+    "command_input": "Ours cmd. input",
+    "no_noise": "Ours no noise",
+    "no_augmentation": "Ours no aug.",
+    "shallow": "Ours shallow net",
+    "expert": "Expert (ceiling)",
+}
+TOWNS = ("town1", "town2")
+
+
+def aggregate(result: dict[str, Any]) -> dict[str, Any]:
+    """One Table 1 cell pair from a benchmark JSON: success over all its episodes, and km
+    driven per infraction of any kind (None: none in `km_driven` km)."""
+    episodes = result["episodes"]
+    km = sum(e["distance_m"] for e in episodes) / 1000.0
+    infractions = int(sum(sum(e["infractions"].values()) for e in episodes))
+    return {
+        "episodes": len(episodes),
+        "success_rate": 100.0 * float(np.mean([e["success"] for e in episodes])),
+        "km_driven": km,
+        "infractions": infractions,
+        "km_per_infraction": km / infractions if infractions else None,
+    }
+
+
+def _km_cell(cell: dict[str, Any]) -> str:
+    value = cell["km_per_infraction"]
+    return f">{cell['km_driven']:.2f}" if value is None else f"{value:.2f}"
+
+
+def _frames(out: Path, name: str) -> int | None:
+    info = out / "data" / name / "meta" / "info.json"
+    return json.loads(info.read_text()).get("total_frames") if info.exists() else None
+
+
+def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str, float]) -> dict[str, Any]:
+    from lerobot_cil.reproduce import dataset_of, recipe, training_curve
+
+    agents: dict[str, Any] = {}
+    for agent in ("expert", *rows):
+        entry: dict[str, Any] = {"label": LABELS[agent]}
+        for town in TOWNS:
+            path = out / "bench" / agent / f"{town}.json"
+            entry[town] = aggregate(json.loads(path.read_text())) if path.exists() else None
+        if agent != "expert":
+            curve = training_curve(out / "train" / f"{agent}.log")
+            data = dataset_of(agent)["name"]
+            entry.update(
+                recipe=f"recipes/{agent}.json",
+                policy=recipe(agent)["policy"],
+                dataset=data,
+                dataset_frames=_frames(out, data),
+                final_loss=curve[-1][1] if curve else None,
+                paper=dict(
+                    zip(
+                        (
+                            "success_town1",
+                            "success_town2",
+                            "km_per_infraction_town1",
+                            "km_per_infraction_town2",
+                        ),
+                        PAPER[agent],
+                        strict=True,
+                    )
+                ),
+            )
+        agents[agent] = entry
+    return {
+        "profile": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(profile).items()},
+        "agents": agents,
+        "timings_s": timings,
+        "note": "success_rate in %, km_per_infraction = km driven / infractions of any kind (null: none)",
+    }
+
+
+def table_markdown(results: dict[str, Any]) -> str:
+    p = results["profile"]
+    frames = {a["dataset"]: a["dataset_frames"] for a in results["agents"].values() if "dataset" in a}
+    data = ", ".join(f"`{k}` {v if v is not None else '?'} frames" for k, v in frames.items())
+    lines = [
+        f"# Table 1 in cil_town (profile `{p['name']}`)",
+        "",
+        f"Ours: data {data} (town1, training weathers, {p['cameras']}); training {p['steps']} steps of "
+        f"batch {p['batch_size']}; benchmark {p['episodes_per_task']} route(s) per town of "
+        f"{', '.join(p['tasks'])} under the {', '.join(p['weathers'])} weathers.",
+        "Paper: CARLA, 2 h of driving, 50 start-goal pairs at least 1 km apart per town.",
+        "Success rate in %; km per infraction of any kind ('>x': none in x km).",
+        "",
+        "| Model | Success town1 | Success town2 | km/infr. town1 | km/infr. town2 "
+        "| Paper success T1 / T2 | Paper km/infr. T1 / T2 |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    order = [a for a in results["agents"] if a != "expert"] + ["expert"]
+    for agent in order:
+        entry = results["agents"][agent]
+        cells = []
+        for key in ("success", "km"):
+            for town in TOWNS:
+                cell = entry[town]
+                if cell is None:
+                    cells.append("—")
+                else:
+                    cells.append(f"{cell['success_rate']:.0f}%" if key == "success" else _km_cell(cell))
+        paper = PAPER.get(agent)
+        paper_cells = (
+            [f"{paper[0]:.0f}% / {paper[1]:.0f}%", f"{paper[2]:.2f} / {paper[3]:.2f}"]
+            if paper
+            else ["—", "—"]
+        )
+        lines.append(f"| {entry['label']} | " + " | ".join(cells + paper_cells) + " |")
+    episodes = {
+        t: results["agents"]["expert"][t]["episodes"] for t in TOWNS if results["agents"]["expert"][t]
+    }
+    lines += ["", f"Episodes per agent and town: {episodes}."]
+    if results["timings_s"]:
+        spent = ", ".join(f"{k} {v / 60:.1f} min" for k, v in results["timings_s"].items())
+        lines.append(f"Wall time (all runs in this folder): {spent}.")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success(results: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    agents = [a for a in results["agents"] if a != "expert"] + ["expert"]  # the table's order
+    x = np.arange(len(agents))
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(agents)), 4))
+    for k, (town, color) in enumerate(zip(TOWNS, ("tab:blue", "tab:orange"), strict=True)):
+        ours = [
+            (results["agents"][a][town] or {}).get("success_rate", math.nan) for a in agents
+        ]  # NaN: not benchmarked
+        ax.bar(x + (k - 0.5) * 0.38, ours, 0.38, color=color, label=f"ours, {town}")
+        paper = [PAPER[a][k] if a in PAPER else math.nan for a in agents]
+        ax.scatter(x + (k - 0.5) * 0.38, paper, marker="_", s=300, color="black", zorder=3)
+    ax.scatter([], [], marker="_", s=300, color="black", label="paper (CARLA)")
+    ax.set_xticks(x, [LABELS[a] for a in agents], rotation=30, ha="right")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"Table 1 in cil_town, profile {results['profile']['name']}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_training(out: Path, rows: tuple[str, ...], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lerobot_cil.reproduce import training_curve
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for row in rows:
+        curve = training_curve(out / "train" / f"{row}.log")
+        if curve:
+            steps, losses = zip(*curve, strict=True)
+            ax.plot(steps, losses, marker="." if len(curve) < 20 else None, label=LABELS[row])
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss (lerobot-train log)")
+    if ax.lines and all(min(line.get_ydata()) > 0 for line in ax.lines):
+        ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def compose_map(out: Path, rows: tuple[str, ...], path: Path) -> str | None:
+    """The benchmark maps of the branched model (or the first row there is), towns side by side."""
+    from PIL import Image
+
+    for agent in ("branched", *rows):
+        images = [out / "bench" / agent / f"{t}.png" for t in TOWNS]
+        if all(p.exists() for p in images):
+            panels = [Image.open(p).convert("RGB") for p in images]
+            width = sum(p.width for p in panels) + 10 * (len(panels) - 1)
+            mosaic = Image.new("RGB", (width, max(p.height for p in panels)), (255, 255, 255))
+            left = 0
+            for panel in panels:
+                mosaic.paste(panel, (left, 0))
+                left += panel.width + 10
+            mosaic.save(path)
+            return agent
+    return None
+
+
+def write_report(out: Path, profile, rows: tuple[str, ...], timings: dict[str, float]) -> str:
+    results = collect_results(out, profile, rows, timings)
+    results["map_agent"] = compose_map(out, rows, out / "map.png")
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    table = table_markdown(results)
+    (out / "table.md").write_text(table)
+    plot_success(results, out / "success.png")
+    plot_training(out, rows, out / "training.png")
+    return table

@@ -1,0 +1,200 @@
+"""`lerobot-cil reproduce`: the Table 1 recipes parse as stock LeRobot configs, the tiny profile
+runs end to end (collect -> lerobot-train -> benchmark -> table and plots) and a second run
+resumes without redoing any stage; the goal columns of the goal-conditional row."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("panda3d")
+
+from lerobot_cil import reproduce
+from lerobot_cil.reproduce_report import PAPER
+from lerobot_cil.sim.env import GOAL_COLUMNS, CilTownEnv, goal_in_car_frame
+
+RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+
+
+@pytest.mark.parametrize("row", reproduce.ROWS)
+def test_recipe_parses_as_a_train_pipeline_config(row, tmp_path):
+    import draccus
+    from lerobot.configs.train import TrainPipelineConfig
+
+    import lerobot_cil  # noqa: F401  (registers the policy types)
+
+    config = draccus.parse(
+        TrainPipelineConfig,
+        config_path=str(RECIPES / f"{row}.json"),
+        args=[f"--dataset.root={tmp_path}", "--steps=7"],
+    )
+    assert config.dataset.root == str(tmp_path) and config.steps == 7  # CLI overrides win
+    assert config.batch_size == 120 and config.policy.optimizer_lr == 2e-4 and not config.policy.push_to_hub
+    policy = config.policy
+    expected = {
+        "branched": ("cil_branched", "command"),
+        "command_input": ("cil_command_input", "command"),
+        "non_conditional": ("cil_command_input", "none"),
+        "goal_conditional": ("cil_command_input", "goal"),
+        "no_noise": ("cil_branched", "command"),
+        "no_augmentation": ("cil_branched", "command"),
+        "shallow": ("cil_branched", "command"),
+    }[row]
+    assert (policy.type, policy.conditioning_type()) == expected
+    assert policy.use_augmentation == (row != "no_augmentation")
+    assert policy.image_module == ("shallow" if row == "shallow" else "paper")
+    if row == "goal_conditional":
+        assert tuple(policy.goal_columns) == GOAL_COLUMNS
+    data = reproduce.dataset_of(row)
+    assert data["goal_columns"] == (row == "goal_conditional")  # the others: the contract's state
+    assert data["town"] == "town1" and data["weather"] == "train"
+    assert data["noise_fraction"] == (0.0 if row == "no_noise" else 0.1)
+    assert row in PAPER
+
+
+@pytest.mark.parametrize("profile", list(reproduce.PROFILES))
+def test_collect_settings_are_valid_collect_flags(profile, tmp_path):
+    from lerobot_cil.sim import collect
+
+    for spec in reproduce.collect_specs().values():
+        args = collect.parse_args(reproduce.collect_argv(spec, reproduce.PROFILES[profile], tmp_path / "d"))
+        assert args.town == "town1" and args.weather == "train"
+        assert args.goal_columns == ("true" if spec["name"] == "town1_goal" else "false")
+        assert args.episodes == reproduce.PROFILES[profile].episodes
+        assert args.noise_fraction == (0.0 if spec["name"].endswith("no_noise") else 0.1)
+
+
+def test_goal_vector_is_in_the_cars_frame():
+    # Facing +y (north): a goal 10 m north is 10 m ahead; one 5 m west is 5 m to the left.
+    assert np.allclose(goal_in_car_frame(0.0, 0.0, np.pi / 2, np.array([0.0, 10.0])), [10.0, 0.0], atol=1e-6)
+    assert np.allclose(goal_in_car_frame(0.0, 0.0, np.pi / 2, np.array([-5.0, 0.0])), [0.0, 5.0], atol=1e-6)
+    assert np.allclose(goal_in_car_frame(1.0, 2.0, 0.0, np.array([4.0, 1.0])), [3.0, -1.0], atol=1e-6)
+
+
+def test_env_delivers_the_goal_columns():
+    from lerobot_cil.sim.config_env import CilTownEnvConfig
+
+    env = CilTownEnv("town2", route_task="straight", goal_in_state=True, episode_length=2)
+    obs, _ = env.reset(seed=1)
+    assert obs["agent_pos"].shape == (4,) and env.observation_space.contains(obs)
+    s = env.sim.ego.state
+    assert np.allclose(obs["agent_pos"][2:], goal_in_car_frame(s.x, s.y, s.yaw, env.sim.route.goal))
+    assert obs["agent_pos"][2] > 5.0  # a straight route: the goal lies ahead
+    env.close()
+    assert CilTownEnvConfig(goal_in_state=True).features["agent_pos"].shape == (4,)
+    assert CilTownEnvConfig().features["agent_pos"].shape == (2,)
+
+
+def test_benchmark_plan_is_the_benchmarks_own():
+    from lerobot_cil.sim import benchmark
+    from lerobot_cil.sim.town import make_town
+
+    tasks = ("straight", "one_turn")
+    episodes = benchmark.benchmark("town1", None, 2, 3, ("train",), tasks)
+    plan = reproduce.benchmark_plan(make_town("town1"), tasks, 2, 3, ("train",))
+    assert len(plan) == len(episodes) == 4
+    for (task, route, weather, split, _), e in zip(plan, episodes, strict=True):
+        assert (task, weather, split) == (e.task, e.weather, e.split)
+        assert np.array_equal(route.path.points, e.planned)
+
+
+def test_parse_loss_line():
+    line = "INFO 2026-12-12 11:00:00 ot_train.py:641 step:12K smpl:384K ep:800 epch:3.10 loss:0.153 grdn:1.2"
+    assert reproduce.parse_loss_line(line) == (12000, 0.153)
+    small = "step:3 smpl:12 ep:0 epch:0.25 loss:1.099 mse_steering.pos:0.5"
+    assert reproduce.parse_loss_line(small) == (3, 1.099)
+    assert reproduce.parse_loss_line("Creating dataset") is None
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("reproduce") / "tiny"
+    assert reproduce.main(["--profile=tiny", f"--output={out}"]) == 0
+    return out
+
+
+def test_tiny_profile_end_to_end(tiny_run):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tiny_run
+    rows = reproduce.PROFILES["tiny"].rows
+    for name in ("table.md", "results.json", "success.png", "training.png", "map.png", "profile.json"):
+        assert (out / name).stat().st_size > 0, name
+    for name, state in (("town1", []), ("town1_goal", list(GOAL_COLUMNS))):
+        dataset = LeRobotDataset(f"local/cil_{name}", root=out / "data" / name)
+        assert dataset.meta.features["observation.state"]["names"] == ["speed.vel", "command.pos", *state]
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["agents"]) == {"expert", *rows}
+    for agent in ("expert", *rows):
+        for town in ("town1", "town2"):
+            cell = results["agents"][agent][town]
+            assert cell["episodes"] == 1
+            assert math.isfinite(cell["success_rate"]) and 0.0 <= cell["success_rate"] <= 100.0
+            assert math.isfinite(cell["km_driven"]) and cell["km_driven"] >= 0.0
+            bench = json.loads((out / "bench" / agent / f"{town}.json").read_text())
+            assert bench["results"]["train"]["straight"]["episodes"] == 1
+    assert results["agents"]["expert"]["town1"]["success_rate"] == 100.0  # the ceiling drives
+    for row in rows:
+        assert results["agents"][row]["final_loss"] is not None
+        assert reproduce.training_curve(out / "train" / f"{row}.log")  # the curve comes from the log
+    assert results["map_agent"] == "branched"
+    table = (out / "table.md").read_text().splitlines()
+    for label in ("Ours branched", "Goal-conditional", "Expert (ceiling)"):
+        line = next(t for t in table if t.startswith(f"| {label} |"))
+        success = [c.strip() for c in line.split("|")[2:4]]
+        assert all(c.endswith("%") and math.isfinite(float(c[:-1])) for c in success), line
+    assert "| 88% / 64% |" in next(t for t in table if t.startswith("| Ours branched |"))
+
+
+def test_second_run_resumes_without_redoing_any_stage(tiny_run, monkeypatch):
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("a finished stage ran again")
+
+    from lerobot_cil.sim import collect
+
+    monkeypatch.setattr(collect, "main", must_not_run)
+    monkeypatch.setattr(reproduce.subprocess, "Popen", must_not_run)  # lerobot-train
+    monkeypatch.setattr(reproduce, "benchmark_agent", must_not_run)
+    checkpoint = reproduce.checkpoint_of(tiny_run / "train" / "branched") / "model.safetensors"
+    before = checkpoint.stat().st_mtime_ns
+    assert reproduce.main(["--profile=tiny", f"--output={tiny_run}"]) == 0
+    assert checkpoint.stat().st_mtime_ns == before
+    assert (tiny_run / "table.md").exists()
+
+
+def test_a_folder_of_another_profile_is_refused(tiny_run, capsys):
+    assert reproduce.main(["--profile=quick", f"--output={tiny_run}"]) == 2
+    assert "profile 'tiny'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        reproduce.main(["--profile=tiny", f"--output={tiny_run}", "--rows=branched,bogus"])
+
+
+@pytest.mark.slow
+def test_a_stopped_training_row_resumes_from_its_checkpoint(tiny_run, tmp_path):
+    import dataclasses
+
+    profile = dataclasses.replace(reproduce.PROFILES["tiny"], steps=2, save_freq=1)
+    run = tmp_path / "branched"
+    reproduce.train_stage("branched", profile, tiny_run / "data" / "town1", run)
+    assert reproduce.trained_steps(run) == 2
+    # As if stopped after the first checkpoint: `last` points at step 1.
+    last = run / "checkpoints" / "last"
+    last.unlink()
+    last.symlink_to(next(p for p in (run / "checkpoints").iterdir() if p.name.endswith("1")).name)
+    assert reproduce.trained_steps(run) == 1
+    reproduce.train_stage("branched", profile, tiny_run / "data" / "town1", run)
+    assert reproduce.trained_steps(run) == 2
+    log = run.with_suffix(".log")
+    assert "'resume': True" in log.read_text()  # stock lerobot-train resumed ...
+    steps = [step for step, _ in reproduce.training_curve(log)]
+    assert steps == [1, 2, 2]  # ... at step 1, and the log goes on
+
+
+def test_a_failing_lerobot_train_is_reported(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(reproduce, "collect_stage", lambda *a: None)
+    monkeypatch.setattr(reproduce, "lerobot_train_script", lambda: "false")  # exits 1
+    assert reproduce.main(["--profile=tiny", f"--output={tmp_path}", "--rows=shallow"]) == 1
+    assert "lerobot-train failed for shallow" in capsys.readouterr().err
+    assert (tmp_path / "train" / "shallow.log").exists() and not (tmp_path / "table.md").exists()
