@@ -419,7 +419,7 @@ def benchmark_agent(
 ) -> dict:
     """Drives the profile's routes with a checkpoint (or the expert when None); writes the JSON
     in `lerobot-cil benchmark`'s layout and the map of the routes next to it."""
-    from lerobot_cil.sim.benchmark import draw_map, run_episode, summarize
+    from lerobot_cil.sim.benchmark import draw_map, episode_record, run_episode, summarize
     from lerobot_cil.sim.town import make_town
 
     town = make_town(town_name)
@@ -455,20 +455,7 @@ def benchmark_agent(
         "weathers": list(profile.weathers),
         "results": summarize(episodes),
         "map": str(map_path),
-        "episodes": [
-            {
-                "task": e.task,
-                "weather": e.weather,
-                "split": e.split,
-                "success": e.success,
-                "route_length_m": e.route_length,
-                "distance_m": e.distance,
-                "time_s": e.time,
-                "infractions": e.infractions,
-                "replans": e.replans,
-            }
-            for e in episodes
-        ],
+        "episodes": [episode_record(e) for e in episodes],
     }
     output.parent.mkdir(parents=True, exist_ok=True)
     draw_map(town, episodes, map_path)

@@ -249,6 +249,21 @@ def benchmark(
     return episodes
 
 
+def episode_record(e: Episode) -> dict:
+    """One episode as it goes into the results JSON."""
+    return {
+        "task": e.task,
+        "weather": e.weather,
+        "split": e.split,
+        "success": e.success,
+        "route_length_m": e.route_length,
+        "distance_m": e.distance,
+        "time_s": e.time,
+        "infractions": e.infractions,
+        "replans": e.replans,
+    }
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="lerobot-cil benchmark", description=__doc__.split("\n")[0])
     parser.add_argument("--town", default="town1", help=f"one of {', '.join(TOWNS)}")
@@ -296,20 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "results": summary,
         "map": str(map_path),
-        "episodes": [
-            {
-                "task": e.task,
-                "weather": e.weather,
-                "split": e.split,
-                "success": e.success,
-                "route_length_m": e.route_length,
-                "distance_m": e.distance,
-                "time_s": e.time,
-                "infractions": e.infractions,
-                "replans": e.replans,
-            }
-            for e in episodes
-        ],
+        "episodes": [episode_record(e) for e in episodes],
     }
     output.write_text(json.dumps(result, indent=2))
     draw_map(make_town(args.town), episodes, map_path)
