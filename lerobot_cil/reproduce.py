@@ -384,20 +384,10 @@ class _PoseTap:
 def benchmark_plan(
     town, tasks: tuple[str, ...], episodes_per_task: int, seed: int, splits: tuple[str, ...]
 ) -> list[tuple]:
-    """(task, route, weather, split, episode seed) per episode, drawn exactly as
-    `lerobot_cil.sim.benchmark.benchmark` draws them, so every agent drives the same pairs."""
-    from lerobot_cil.sim.weather import weather_names
-    from lerobot_cil.sim.world import task_route
+    """The benchmark's own plan, so every agent here drives the pairs `lerobot-cil benchmark` does."""
+    from lerobot_cil.sim.benchmark import benchmark_plan as plan
 
-    plan = []
-    for t, task in enumerate(tasks):
-        rng = np.random.default_rng([seed, t])
-        routes = [task_route(town, task, rng) for _ in range(episodes_per_task)]
-        for split in splits:
-            names = weather_names(split)
-            for k, route in enumerate(routes):
-                plan.append((task, route, names[k % len(names)], split, seed * 100_003 + k))
-    return plan
+    return plan(town, tasks, episodes_per_task, seed, splits)
 
 
 def shorten(town, route, metres: float):

@@ -215,6 +215,22 @@ def draw_map(town: Town, episodes: list[Episode], path: Path) -> None:
     save_png(mosaic, path)
 
 
+def benchmark_plan(
+    town: Town, tasks: tuple[str, ...], episodes_per_task: int, seed: int, splits: tuple[str, ...]
+) -> list[tuple]:
+    """(task, route, weather, split, episode seed) per episode. Start-goal pairs depend only on the
+    seed, the town and the task, so every agent drives the same ones."""
+    plan = []
+    for t, task in enumerate(tasks):
+        rng = np.random.default_rng([seed, t])
+        routes = [task_route(town, task, rng) for _ in range(episodes_per_task)]
+        for split in splits:
+            names = weather_names(split)
+            for k, route in enumerate(routes):
+                plan.append((task, route, names[k % len(names)], split, seed * 100_003 + k))
+    return plan
+
+
 def benchmark(
     town_name: str,
     driver=None,
@@ -230,15 +246,7 @@ def benchmark(
         from lerobot_cil.sim.render import TownRenderer
 
         renderer = TownRenderer(town, tuple(driver.cameras))
-    # Start-goal pairs depend only on the seed, the town and the task: every agent drives the same.
-    plan = []
-    for t, task in enumerate(tasks):
-        rng = np.random.default_rng([seed, t])
-        routes = [task_route(town, task, rng) for _ in range(episodes_per_task)]
-        for split in splits:
-            names = weather_names(split)
-            for k, route in enumerate(routes):
-                plan.append((task, route, names[k % len(names)], split, seed * 100_003 + k))
+    plan = benchmark_plan(town, tasks, episodes_per_task, seed, splits)
     episodes = []
     for task, route, weather_name, split, episode_seed in tqdm(
         plan, desc=f"Benchmark {town_name}", unit="episode"
