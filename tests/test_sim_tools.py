@@ -194,3 +194,18 @@ def test_benchmark_with_the_expert(tmp_path):
     assert Image.open(output.with_suffix(".png")).size[0] > 500
     with pytest.raises(SystemExit):
         benchmark.main(["--town=town1", f"--output={output}"])  # neither --expert nor --policy.path
+
+
+def test_a_tasks_routes_do_not_depend_on_the_other_tasks_asked_for():
+    from lerobot_cil.sim.town import make_town
+
+    town = make_town("town1")
+    alone = benchmark.benchmark_plan(town, ("one_turn",), 3, 0, ("train",))
+    together = benchmark.benchmark_plan(town, ("straight", "one_turn"), 3, 0, ("train",))
+    together = [p for p in together if p[0] == "one_turn"]
+    assert len(alone) == len(together) == 3
+    for a, b in zip(alone, together, strict=True):
+        assert np.array_equal(a[1].path.points, b[1].path.points)
+    # and a different task gets different routes from the same seed
+    straight = benchmark.benchmark_plan(town, ("straight",), 3, 0, ("train",))
+    assert not np.array_equal(straight[0][1].path.points, alone[0][1].path.points)

@@ -219,10 +219,11 @@ def benchmark_plan(
     town: Town, tasks: tuple[str, ...], episodes_per_task: int, seed: int, splits: tuple[str, ...]
 ) -> list[tuple]:
     """(task, route, weather, split, episode seed) per episode. Start-goal pairs depend only on the
-    seed, the town and the task, so every agent drives the same ones."""
+    seed, the town and the task (not on which other tasks are asked for), so every agent drives
+    the same ones."""
     plan = []
-    for t, task in enumerate(tasks):
-        rng = np.random.default_rng([seed, t])
+    for task in tasks:
+        rng = np.random.default_rng([seed, TASKS.index(task)])
         routes = [task_route(town, task, rng) for _ in range(episodes_per_task)]
         for split in splits:
             names = weather_names(split)
