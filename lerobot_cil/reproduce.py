@@ -21,9 +21,9 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
 
 - `tiny`: seconds per row (12 frames, 2 steps, one 10 m route per town driven at 2 fps);
   checks that the pipeline runs, says nothing about driving.
-- `quick`: a 2-core CPU in about 35 minutes at most; far below the paper's scale (5 k frames,
-  300 steps of batch 32, 4 one-turn routes per town), so expect the ordering of the rows to be
-  noisy and the success rates low.
+- `quick`: a 2-core CPU in about 45-50 minutes; far below the paper's scale (5 k frames, 900
+  steps of batch 32 with lighter dropout, 8 straight and 8 one-turn routes per town), so expect
+  the ordering of the rows to be noisy.
 - `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps),
   7 x 100 k steps of batch 120, 50 navigation routes with traffic per town and row. Duration,
   from the figures measured on CPU: collection 3 x 72 k frames at ~50 frames/s ≈ 72 min;
@@ -96,19 +96,23 @@ class Profile:
     train_args: tuple[str, ...] = field(default_factory=tuple)
 
 
-# `quick` (2-core CPU, well under an hour), by arithmetic from measured figures: collection runs
-# at ~50 frames/s with 3 cameras, training at 0.25-0.4 s per step of batch 32 (bfloat16), the
-# policy benchmark at ~25 steps/s (40 ms per step).
+# `quick` (2-core CPU, well under an hour), by arithmetic from figures measured on a quiet 2-core
+# machine: collection runs at ~70 frames/s with 3 cameras, training at ~0.3 s per step of batch 32
+# (bfloat16) plus ~20 s of start-up per run, the policy benchmark at ~150 steps/s.
 # - data: 3 datasets (town1, the same plus goal columns, no noise) x 16 episodes x <= 300 frames
-#   (random routes average ~450 frames, so most are cut at 300) = <= 4 800 frames each,
-#   <= 3 x 96 s = 4.8 min;
-# - training: 7 rows x 300 steps x 0.25-0.4 s = 9-14 min, plus ~20 s of start-up per run (2.3 min);
-#   300 x 32 = 9 600 samples, two passes over the data;
-# - benchmark: one_turn (a single intersection: the cheapest task where the command matters;
-#   navigation routes here are ~330 m, timeout ~1 300 steps, too long) under the training
-#   weathers, 4 routes per town: timeout ~340 steps = ~14 s per route at worst, 7 rows x 2 towns
-#   x 4 x 14 s = 13 min (the expert needs no rendering: seconds);
-# total <= ~35 min (every route timing out), ~29 min at the faster training rate.
+#   (random routes average ~450 frames, so most are cut at 300) = <= 4 800 frames each, ~3.5 min;
+# - training: 7 rows x 900 steps x 0.3 s = 32 min, plus 2.3 min of start-up; 900 x 32 = 29 k
+#   samples, six passes over the data;
+# - regularization: the paper's dropout (20 % after every conv layer, 50 % after every FC layer)
+#   is made for 100 k+ steps. At 900 steps it keeps every row from learning to drive (measured:
+#   the branched model reached 10 % in town1 with it, 65 % with the lighter dropout below, same
+#   data, steps and routes), so `quick` trains every row with no conv dropout (as the authors'
+#   released agent does) and 30 % after the FC layers;
+# - benchmark: straight and one_turn (a single intersection: the cheapest task where the command
+#   matters; navigation routes here are ~330 m, timeout ~1 300 steps, too long), 8 routes each per
+#   town, training weathers: ~3 s per route, 7 rows x 2 towns x 16 x 3 s = 11 min at worst;
+# total ~45-50 min.
+SHORT_RUN_DROPOUT = ("--policy.conv_dropout=0.0", "--policy.fc_dropout=0.3", "--policy.branch_dropout=0.3")
 PROFILES: dict[str, Profile] = {
     "tiny": Profile(
         "tiny",
@@ -141,14 +145,15 @@ PROFILES: dict[str, Profile] = {
         video=True,
         vehicles=15,
         pedestrians=20,
-        steps=300,
+        steps=900,
         batch_size=32,
         num_workers=2,
-        log_freq=10,
+        log_freq=25,
         save_freq=None,
-        tasks=("one_turn",),
+        tasks=("straight", "one_turn"),
         weathers=("train",),
-        episodes_per_task=4,
+        episodes_per_task=8,
+        train_args=SHORT_RUN_DROPOUT,
     ),
     "full": Profile(
         "full",
@@ -246,6 +251,23 @@ def trained_steps(run: Path) -> int:
         return 0
 
 
+def fresh_train_command(row: str, profile: Profile, data_root: Path, run: Path) -> list[str]:
+    """The stock `lerobot-train` command of a row: its recipe with the profile's sizes."""
+    return [
+        lerobot_train_script(),
+        f"--config_path={RECIPES / f'{row}.json'}",
+        f"--dataset.root={data_root}",
+        f"--output_dir={run}",
+        f"--steps={profile.steps}",
+        f"--batch_size={profile.batch_size}",
+        f"--num_workers={profile.num_workers}",
+        # The final checkpoint (training_step.json == steps) marks a finished row.
+        f"--save_freq={profile.save_freq or profile.steps}",
+        f"--log_freq={profile.log_freq}",
+        *profile.train_args,
+    ]
+
+
 def train_stage(row: str, profile: Profile, data_root: Path, run: Path) -> None:
     done = trained_steps(run)
     has_model = (checkpoint_of(run) / "model.safetensors").exists()
@@ -263,19 +285,7 @@ def train_stage(row: str, profile: Profile, data_root: Path, run: Path) -> None:
         # lerobot-train refuses an existing output_dir; a run without a checkpoint starts again.
         shutil.rmtree(run, ignore_errors=True)
         run.parent.mkdir(parents=True, exist_ok=True)
-        command = [
-            lerobot_train_script(),
-            f"--config_path={RECIPES / f'{row}.json'}",
-            f"--dataset.root={data_root}",
-            f"--output_dir={run}",
-            f"--steps={profile.steps}",
-            f"--batch_size={profile.batch_size}",
-            f"--num_workers={profile.num_workers}",
-            # The final checkpoint (training_step.json == steps) marks a finished row.
-            f"--save_freq={profile.save_freq or profile.steps}",
-            f"--log_freq={profile.log_freq}",
-            *profile.train_args,
-        ]
+        command = fresh_train_command(row, profile, data_root, run)
         mode = "w"
     log.info("train %s: %s", row, " ".join(command))
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1"}
@@ -464,7 +474,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--profile",
         default="quick",
         choices=list(PROFILES),
-        help="tiny: the test's seconds; quick: a 2-core CPU, <= ~35 min; full: the paper's scale, a GPU",
+        help="tiny: the test's seconds; quick: a 2-core CPU, ~45-50 min; full: the paper's scale, a GPU",
     )
     parser.add_argument("--output", required=True, help="folder for data, runs, results (reused to resume)")
     parser.add_argument("--rows", default=None, help=f"comma-separated, from {','.join(ROWS)}")

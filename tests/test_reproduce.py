@@ -198,3 +198,28 @@ def test_a_failing_lerobot_train_is_reported(tmp_path, monkeypatch, capsys):
     assert reproduce.main(["--profile=tiny", f"--output={tmp_path}", "--rows=shallow"]) == 1
     assert "lerobot-train failed for shallow" in capsys.readouterr().err
     assert (tmp_path / "train" / "shallow.log").exists() and not (tmp_path / "table.md").exists()
+
+
+@pytest.mark.parametrize("profile", sorted(reproduce.PROFILES))
+def test_profile_policy_overrides_name_fields_of_every_rows_policy(profile, tmp_path):
+    # The quick profile's lighter dropout reaches lerobot-train as --policy.* flags; a renamed
+    # config field would otherwise only fail three quarters of an hour into a run.
+    from dataclasses import fields
+
+    from lerobot.configs import PreTrainedConfig
+
+    import lerobot_cil  # noqa: F401
+
+    p = reproduce.PROFILES[profile]
+    for row in p.rows:
+        command = reproduce.fresh_train_command(row, p, tmp_path / "data", tmp_path / row)
+        assert command[1] == f"--config_path={reproduce.RECIPES / f'{row}.json'}"
+        assert f"--steps={p.steps}" in command
+        assert command[len(command) - len(p.train_args) :] == list(p.train_args)
+        names = {
+            f.name for f in fields(PreTrainedConfig.get_choice_class(reproduce.recipe(row)["policy"]["type"]))
+        }
+        for flag in p.train_args:
+            key, _, value = flag.removeprefix("--").partition("=")
+            assert key.startswith("policy.") and key.removeprefix("policy.") in names, flag
+            assert value, flag
