@@ -9,8 +9,8 @@
    a table, `summary.json`, and top-down maps of the routes driven.
 
 Every stage is skipped when its output exists (`--retrain` trains again), so a stopped run goes
-on where it stopped. The default sizes take about a quarter of an hour on two CPU cores and are
-a smoke-scale run, not a result: `lerobot-cil reproduce` is the experiment.
+on where it stopped. The default sizes take about 12 minutes on two quiet CPU cores and are a
+smoke-scale run, not a result: `lerobot-cil reproduce` is the experiment.
 """
 
 import argparse
@@ -22,6 +22,7 @@ import sys
 from pathlib import Path
 
 from lerobot_cil.cli import add_bool_flag
+from lerobot_cil.reproduce import SHORT_RUN_DROPOUT
 
 REPO_ID = "local/cil_demo_town1"
 
@@ -67,6 +68,9 @@ def train(args: argparse.Namespace, root: Path, output: Path) -> Path:
         f"--log_freq={max(1, args.steps // 20)}",
         f"--num_workers={args.num_workers}",
         "--wandb.enable=false",
+        # The paper's dropout is made for 100k+ steps; at 1,500 it keeps the model from learning
+        # to drive (recipes/RESULTS.md), so the demo trains with the quick profile's.
+        *(() if args.paper_dropout else SHORT_RUN_DROPOUT),
     ]
     print("[demo] $ " + " ".join(command), flush=True)
     subprocess.run(command, check=True, env={**os.environ, "WANDB_MODE": "disabled"})
@@ -107,6 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default="straight,one_turn,navigation")
     parser.add_argument("--seed", type=int, default=0)
     add_bool_flag(parser, "--retrain", "train and evaluate again even if outputs exist")
+    add_bool_flag(
+        parser,
+        "--paper_dropout",
+        "train with the paper's dropout (20 %% conv, 50 %% FC), not the lighter one",
+    )
     args = parser.parse_args(argv)
 
     out: Path = args.output

@@ -18,6 +18,9 @@ def test_main_job_collects_trains_and_benchmarks(tmp_path, capsys):
         assert all(0 <= v <= 100 for v in row["success_rate"].values())
     assert summary["expert town1"]["success_rate"]["train"] == 100.0
     assert (tmp_path / "branched_town2.png").stat().st_size > 1000
+    # The short run's lighter dropout reached lerobot-train and the saved policy.
+    config = json.loads((tmp_path / "train/checkpoints/last/pretrained_model/config.json").read_text())
+    assert (config["conv_dropout"], config["fc_dropout"], config["branch_dropout"]) == (0.0, 0.3, 0.3)
     assert "Success rate" in capsys.readouterr().out
     # A second run finds every stage's output and redoes nothing.
     assert main(["demo", *args]) == 0
