@@ -26,11 +26,11 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
   the ordering of the rows to be noisy.
 - `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps),
   7 x 100 k steps of batch 120, 50 navigation routes with traffic per town and row. Duration,
-  from the figures measured on CPU: collection 3 x 72 k frames at ~50 frames/s ≈ 72 min;
+  from the figures measured on a 2-core CPU: collection 3 x 72 k frames at ~70 frames/s ≈ 50 min;
   benchmark 7 policies x 2 towns x 50 routes of ~500 (reached) to ~1300 (timed out) steps at
-  ~25 steps/s (rendering is on the CPU) ≈ 4 to 10 h; training 7 x 100 k steps at the GPU's step
-  rate (at 10 steps/s, 20 h; measure yours with `lerobot-cil throughput`). About a day or two
-  in total. Rows can train on several GPUs at once with `--rows` (one process per GPU, same
+  ~100 steps/s (rendering is on the CPU; the quick run's routes without traffic went at ~150)
+  ≈ 1 to 2.5 h; training 7 x 100 k steps at the GPU's step rate (at 10 steps/s, 20 h; measure
+  yours with `lerobot-cil throughput`). About a day in total. Rows can train on several GPUs at once with `--rows` (one process per GPU, same
   `--output`) once a first run has collected the data.
 """
 
