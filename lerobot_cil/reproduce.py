@@ -30,8 +30,9 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
   benchmark 7 policies x 2 towns x 50 routes of ~500 (reached) to ~1300 (timed out) steps at
   ~100 steps/s (rendering is on the CPU; the quick run's routes without traffic went at ~150)
   ≈ 1 to 2.5 h; training 7 x 100 k steps at the GPU's step rate (at 10 steps/s, 20 h; measure
-  yours with `lerobot-cil throughput`). About a day in total. Rows can train on several GPUs at once with `--rows` (one process per GPU, same
-  `--output`) once a first run has collected the data.
+  yours with `lerobot-cil throughput`). About a day in total. Rows can train on several GPUs at
+  once with `--rows` (one process per GPU, same `--output`) once a first run has collected the
+  data.
 """
 
 import argparse
