@@ -315,6 +315,7 @@ def test_not_every_driver_yields_to_the_ego_car():
     traffic.ego_committed = set()
     assert traffic.request(node, pushy, yields=False) and traffic.holders[node] == pushy
     assert not traffic.request(node, Traffic.EGO)  # now the ego car waits
+    assert traffic.taken_from_ego == 1  # what the benchmark records as gave_way
 
 
 def test_the_ego_car_gives_way_to_a_driver_that_takes_its_intersection():

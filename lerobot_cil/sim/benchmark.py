@@ -61,7 +61,9 @@ class Episode:
     infractions: dict[str, int]
     trajectory: np.ndarray
     replans: int
-    log: dict = field(default_factory=dict)  # commands, intersections, pedestrians_crossed_ahead
+    # commands, intersections, pedestrians_crossed_ahead, and gave_way: times a driver that does
+    # not yield took an intersection the ego car had claimed
+    log: dict = field(default_factory=dict)
 
     @property
     def task(self) -> str:
@@ -130,7 +132,7 @@ def run_episode(town: Town, spec: EpisodeSpec, agent, renderer=None, fps: int = 
         dict(sim.counter.counts),
         np.array(sim.trajectory),
         sim.replans,
-        sim.log.record(),
+        {**sim.log.record(), "gave_way": sim.traffic.taken_from_ego},
     )
 
 

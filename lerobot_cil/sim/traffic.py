@@ -45,6 +45,7 @@ class Traffic:
         lanes = sorted(town.lanes)
         self.holders: dict[int, int] = {}  # intersection -> the vehicle crossing it (EGO: the ego car)
         self.ego_committed: set[int] = set()  # intersections the ego car can no longer stop before
+        self.taken_from_ego = 0  # times a driver took an intersection the ego car had claimed
         roads: list[tuple[int, int]] = []  # lane of each car (the lane it is on or has just left)
         s, cruise, colors, yields = [], [], [], []
         taken = [np.asarray(p) for p in avoid]
@@ -119,6 +120,7 @@ class Traffic:
         yield takes a claim of the ego car's that the ego car can still give up."""
         holder = self.holders.get(node)
         if holder is None or (holder == self.EGO and not yields and node not in self.ego_committed):
+            self.taken_from_ego += holder == self.EGO
             self.holders[node] = who
             return True
         return holder == who
