@@ -35,19 +35,105 @@ LABELS = {
 TOWNS = ("town1", "town2")
 
 
+# A car that has covered less than this when its episode ends never got going (see `aggregate`).
+NEVER_MOVED_M = 1.0
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a success rate, in %; unlike the normal approximation it
+    stays inside [0, 100] and is honest at 0 or n successes."""
+    if n == 0:
+        return (0.0, 100.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half))
+
+
 def aggregate(result: dict[str, Any]) -> dict[str, Any]:
-    """One Table 1 cell pair from a benchmark JSON: success over all its episodes, and km
-    driven per infraction of any kind (None: none in `km_driven` km)."""
+    """One Table 1 cell pair from a benchmark JSON: success over all its episodes (with its
+    interval and per task), and km driven per infraction of any kind (None: none in `km_driven`
+    km). `never_moved` counts episodes in which the car did not start from standstill at all
+    (the inertia problem of behaviour cloning: at speed 0 the model predicts braking)."""
     episodes = result["episodes"]
     km = sum(e["distance_m"] for e in episodes) / 1000.0
     infractions = int(sum(sum(e["infractions"].values()) for e in episodes))
+    successes = int(sum(bool(e["success"]) for e in episodes))
+    tasks: dict[str, dict[str, int]] = {}
+    for e in episodes:
+        cell = tasks.setdefault(e["task"], {"successes": 0, "episodes": 0})
+        cell["successes"] += bool(e["success"])
+        cell["episodes"] += 1
     return {
         "episodes": len(episodes),
-        "success_rate": 100.0 * float(np.mean([e["success"] for e in episodes])),
+        "successes": successes,
+        "success_rate": 100.0 * successes / len(episodes) if episodes else math.nan,
+        "success_wilson95": list(wilson_interval(successes, len(episodes))),
+        "by_task": tasks,
+        "never_moved": int(sum(e["distance_m"] < NEVER_MOVED_M for e in episodes)),
         "km_driven": km,
         "infractions": infractions,
         "km_per_infraction": km / infractions if infractions else None,
     }
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar test: the probability, if neither row is better, of a split of
+    the discordant episodes (those one row completes and the other does not) at least this
+    uneven; a binomial test of `only_a` out of `only_a + only_b` at 1/2."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2**n
+    return min(1.0, 2.0 * tail)
+
+
+# The paper's claims that Table 1 supports, each as (better row, worse row, towns, task or None):
+# the rows drive the same episodes, so each is tested paired, episode by episode.
+CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], str | None], ...] = (
+    ("branched > command input", "branched", "command_input", TOWNS, None),
+    ("branched > non-conditional on one-turn routes", "branched", "non_conditional", TOWNS, "one_turn"),
+    ("branched > goal-conditional on one-turn routes", "branched", "goal_conditional", TOWNS, "one_turn"),
+    ("no noise injection < branched, in town2", "branched", "no_noise", ("town2",), None),
+    ("no augmentation < branched, in town2", "branched", "no_augmentation", ("town2",), None),
+    ("shallow < branched, in town2", "branched", "shallow", ("town2",), None),
+)
+
+
+def _outcomes(out: Path, agent: str, towns: tuple[str, ...], task: str | None) -> dict[tuple, bool] | None:
+    outcomes = {}
+    for town in towns:
+        path = out / "bench" / agent / f"{town}.json"
+        if not path.exists():
+            return None
+        for e in json.loads(path.read_text())["episodes"]:
+            if task is None or e["task"] == task:
+                outcomes[town, e["task"], e["route_id"], e["weather"]] = bool(e["success"])
+    return outcomes
+
+
+def paired_claims(out: Path) -> list[dict[str, Any]]:
+    """Each claim of `CLAIMS` whose two rows were benchmarked: the episodes only the better row
+    completes, only the worse one does, and the exact McNemar p-value."""
+    claims = []
+    for claim, better, worse, towns, task in CLAIMS:
+        a, b = _outcomes(out, better, towns, task), _outcomes(out, worse, towns, task)
+        if a is None or b is None or a.keys() != b.keys():
+            continue
+        only_a = sum(a[k] and not b[k] for k in a)
+        only_b = sum(b[k] and not a[k] for k in a)
+        p = mcnemar_exact(only_a, only_b)
+        claims.append(
+            dict(
+                claim=claim,
+                episodes=len(a),
+                only_better=only_a,
+                only_worse=only_b,
+                p=p,
+                supported=bool(p < 0.05 and only_a > only_b),
+            )
+        )
+    return claims
 
 
 def _km_cell(cell: dict[str, Any]) -> str:
@@ -95,6 +181,7 @@ def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str
     return {
         "profile": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(profile).items()},
         "agents": agents,
+        "claims": paired_claims(out),
         "timings_s": timings,
         "note": "success_rate in %, km_per_infraction = km driven / infractions of any kind (null: none)",
     }
@@ -108,8 +195,9 @@ def table_markdown(results: dict[str, Any]) -> str:
         f"# Table 1 in cil_town (profile `{p['name']}`)",
         "",
         f"Ours: data {data} (town1, training weathers, {p['cameras']}); training {p['steps']} steps of "
-        f"batch {p['batch_size']}; benchmark {p['episodes_per_task']} route(s) per town of "
-        f"{', '.join(p['tasks'])} under the {', '.join(p['weathers'])} weathers.",
+        f"batch {p['batch_size']}; benchmark {p['episodes_per_task']} start-goal pose(s) per task "
+        f"({', '.join(p['tasks'])}) and town, each under every weather of the "
+        f"{', '.join(p['weathers'])} split(s), the same episodes for every row.",
         "Paper: CARLA, 2 h of driving, 50 start-goal pairs at least 1 km apart per town.",
         "Success rate in %; km per infraction of any kind ('>x': none in x km).",
         "",
@@ -142,7 +230,59 @@ def table_markdown(results: dict[str, Any]) -> str:
     if results["timings_s"]:
         spent = ", ".join(f"{k} {v / 60:.1f} min" for k, v in results["timings_s"].items())
         lines.append(f"Wall time (all runs in this folder): {spent}.")
+    lines += ["", *_task_table(results, order)]
+    if results.get("claims"):
+        lines += [
+            "",
+            "The paper's claims, tested paired (the same episodes for both rows; exact McNemar test on "
+            "the episodes one row completes and the other does not). A start-goal pose is driven under "
+            "several weathers, and those episodes are not independent, so p is optimistic:",
+            "",
+            "| Claim | episodes | only the first row | only the second | p | supported at p < 0.05 |",
+            "|---|---:|---:|---:|---:|---|",
+        ]
+        for c in results["claims"]:
+            lines.append(
+                f"| {c['claim']} | {c['episodes']} | {c['only_better']} | {c['only_worse']} | {c['p']:.2g} "
+                f"| {'yes' if c['supported'] else 'no'} |"
+            )
     return "\n".join(lines) + "\n"
+
+
+def _task_table(results: dict[str, Any], order: list[str]) -> list[str]:
+    """Routes completed per task and town, the 95 % interval of each town's rate, and how many
+    episodes the car never started."""
+    tasks = list(results["profile"]["tasks"])
+    head = [f"{town} {task}" for town in TOWNS for task in tasks]
+    lines = [
+        "Per task (routes completed / driven), each town's success with its 95 % Wilson interval, "
+        "and episodes in which the car never started from standstill:",
+        "",
+        "| Model | "
+        + " | ".join(head)
+        + " | "
+        + " | ".join(f"{t} (95 % interval)" for t in TOWNS)
+        + " | never moved T1 / T2 |",
+        "|---|" + "---:|" * (len(head) + len(TOWNS) + 1),
+    ]
+    for agent in order:
+        entry = results["agents"][agent]
+        cells = []
+        for town in TOWNS:
+            by_task = (entry[town] or {}).get("by_task", {})
+            cells += [
+                f"{by_task[t]['successes']}/{by_task[t]['episodes']}" if t in by_task else "—" for t in tasks
+            ]
+        for town in TOWNS:
+            cell = entry[town]
+            cells.append(
+                f"{cell['success_rate']:.0f}% [{cell['success_wilson95'][0]:.0f}, {cell['success_wilson95'][1]:.0f}]"
+                if cell
+                else "—"
+            )
+        moved = [str(entry[t]["never_moved"]) if entry[t] else "—" for t in TOWNS]
+        lines.append(f"| {entry['label']} | " + " | ".join(cells) + f" | {' / '.join(moved)} |")
+    return lines
 
 
 def plot_success(results: dict[str, Any], path: Path) -> None:
@@ -155,10 +295,12 @@ def plot_success(results: dict[str, Any], path: Path) -> None:
     x = np.arange(len(agents))
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(agents)), 4))
     for k, (town, color) in enumerate(zip(TOWNS, ("tab:blue", "tab:orange"), strict=True)):
-        ours = [
-            (results["agents"][a][town] or {}).get("success_rate", math.nan) for a in agents
-        ]  # NaN: not benchmarked
-        ax.bar(x + (k - 0.5) * 0.38, ours, 0.38, color=color, label=f"ours, {town}")
+        cells = [results["agents"][a][town] or {} for a in agents]
+        ours = [c.get("success_rate", math.nan) for c in cells]  # NaN: not benchmarked
+        lo, hi = zip(*(c.get("success_wilson95", (math.nan, math.nan)) for c in cells), strict=True)
+        errors = [np.subtract(ours, lo), np.subtract(hi, ours)]  # the 95 % Wilson interval
+        ax.bar(x + (k - 0.5) * 0.38, ours, 0.38, color=color, label=f"ours, {town} (95 % interval)")
+        ax.errorbar(x + (k - 0.5) * 0.38, ours, yerr=errors, fmt="none", ecolor="0.3", capsize=3, lw=1)
         paper = [PAPER[a][k] if a in PAPER else math.nan for a in agents]
         ax.scatter(x + (k - 0.5) * 0.38, paper, marker="_", s=300, color="black", zorder=3)
     ax.scatter([], [], marker="_", s=300, color="black", label="paper (CARLA)")

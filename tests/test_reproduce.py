@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("panda3d")
 
 from lerobot_cil import reproduce
-from lerobot_cil.reproduce_report import PAPER
+from lerobot_cil.reproduce_report import PAPER, aggregate, mcnemar_exact, paired_claims, wilson_interval
 from lerobot_cil.sim.env import CilTownEnv
 from lerobot_cil.sim.world import GOAL_COLUMNS, goal_in_car_frame
 
@@ -113,6 +113,68 @@ def test_parse_loss_line():
     small = "step:3 smpl:12 ep:0 epch:0.25 loss:1.099 mse_steering.pos:0.5"
     assert reproduce.parse_loss_line(small) == (3, 1.099)
     assert reproduce.parse_loss_line("Creating dataset") is None
+
+
+def test_wilson_interval_on_known_values():
+    # Wilson (1927) / Newcombe (1998), 95 %: 20 of 32 -> [45.3, 77.1]; 0 of 32 -> [0, 10.7]
+    lo, hi = wilson_interval(20, 32)
+    assert (round(lo, 1), round(hi, 1)) == (45.3, 77.1)
+    lo, hi = wilson_interval(0, 32)
+    assert lo == 0.0 and round(hi, 1) == 10.7
+    assert wilson_interval(32, 32)[1] == 100.0 and round(wilson_interval(32, 32)[0], 1) == 89.3
+
+
+def test_aggregate_counts_per_task_and_cars_that_never_started():
+    def episode(task, success, distance, infractions=0):
+        return {
+            "task": task,
+            "success": success,
+            "distance_m": distance,
+            "infractions": {"sidewalk": infractions},
+        }
+
+    cell = aggregate(
+        {
+            "episodes": [
+                episode("straight", True, 80.0),
+                episode("straight", False, 0.2),  # stood still until the timeout
+                episode("one_turn", False, 40.0, infractions=2),
+                episode("one_turn", True, 90.0),
+            ]
+        }
+    )
+    assert cell["successes"] == 2 and cell["success_rate"] == 50.0
+    assert cell["by_task"] == {
+        "straight": {"successes": 1, "episodes": 2},
+        "one_turn": {"successes": 1, "episodes": 2},
+    }
+    assert cell["never_moved"] == 1
+    assert cell["infractions"] == 2 and math.isclose(cell["km_driven"], 0.2102)
+
+
+def test_exact_mcnemar_on_known_values():
+    assert mcnemar_exact(5, 0) == 2 / 2**5  # all five discordant episodes one way: 0.0625
+    assert math.isclose(mcnemar_exact(9, 7), 2 * 26333 / 2**16)  # sum of C(16, 0..7) = 26333
+    assert mcnemar_exact(7, 9) == mcnemar_exact(9, 7) and mcnemar_exact(0, 0) == 1.0
+
+
+def test_paired_claims_compare_the_same_episodes(tmp_path):
+    def write(agent, town, successes):
+        episodes = [
+            {"task": "one_turn", "route_id": f"one_turn-{k:03d}", "weather": "clear_noon", "success": ok}
+            for k, ok in enumerate(successes)
+        ]
+        path = tmp_path / "bench" / agent / f"{town}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"episodes": episodes}))
+
+    for town in ("town1", "town2"):
+        write("branched", town, [True] * 6 + [False] * 2)
+        write("non_conditional", town, [False] * 6 + [True, False])
+    (claim,) = [c for c in paired_claims(tmp_path) if "non-conditional" in c["claim"]]
+    assert (claim["episodes"], claim["only_better"], claim["only_worse"]) == (16, 12, 2)
+    assert math.isclose(claim["p"], mcnemar_exact(12, 2)) and claim["supported"]
+    assert not [c for c in paired_claims(tmp_path) if "command input" in c["claim"]]  # not benchmarked
 
 
 @pytest.fixture(scope="module")
