@@ -45,7 +45,6 @@ import hashlib
 import json
 import logging
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -57,9 +56,11 @@ from typing import Any
 
 from tqdm import tqdm
 
+from lerobot_cil.recipes import RECIPES, dataset_of
+from lerobot_cil.train_log import parse_loss_line
+
 log = logging.getLogger("lerobot_cil.reproduce")
 
-RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 # The rows of the paper's Table 1, in its order; each has recipes/<row>.json.
 ROWS = (
     "non_conditional",
@@ -183,25 +184,6 @@ PROFILES: dict[str, Profile] = {
 
 
 # --- stage 1: data ------------------------------------------------------------------------------
-
-
-def collect_specs() -> dict[str, dict]:
-    """recipes/collect.json: {name: lerobot-cil collect settings}."""
-    data = json.loads((RECIPES / "collect.json").read_text())
-    return {d["name"]: d for d in data["datasets"]}
-
-
-def recipe(row: str) -> dict:
-    return json.loads((RECIPES / f"{row}.json").read_text())
-
-
-def dataset_of(row: str) -> dict:
-    """The collect settings of the dataset the row's recipe trains on (matched by repo_id)."""
-    repo_id = recipe(row)["dataset"]["repo_id"]
-    for spec in collect_specs().values():
-        if spec["repo_id"] == repo_id:
-            return spec
-    raise ValueError(f"recipes/{row}.json trains on {repo_id}, which recipes/collect.json does not define")
 
 
 def collect_argv(spec: dict, profile: Profile, root: Path) -> list[str]:
@@ -332,29 +314,6 @@ def train_stage(row: str, profile: Profile, data_root: Path, run: Path, data_key
     if rc != 0:
         tail = "".join(logfile.read_text().splitlines(keepends=True)[-30:])
         raise RuntimeError(f"lerobot-train failed for {row} (exit {rc}); end of {logfile}:\n{tail}")
-
-
-_LOSS_LINE = re.compile(r"step:(\S+)\s.*?(?<![\w.])loss:([-+0-9.eE]+|nan|inf)")
-_SUFFIX = {"": 1, "K": 1e3, "M": 1e6, "B": 1e9}
-
-
-def parse_loss_line(line: str) -> tuple[int, float] | None:
-    """(step, loss) from one of lerobot-train's `step:1K smpl:... loss:0.123 ...` log lines."""
-    match = _LOSS_LINE.search(line)
-    if match is None:
-        return None
-    number = re.fullmatch(r"([0-9.]+)([KMB]?)", match.group(1))
-    if number is None:
-        return None
-    # lerobot prints big numbers rounded (`12K`): good enough for a curve.
-    return int(float(number.group(1)) * _SUFFIX[number.group(2)]), float(match.group(2))
-
-
-def training_curve(logfile: Path) -> list[tuple[int, float]]:
-    if not logfile.exists():
-        return []
-    points = [parse_loss_line(line) for line in logfile.read_text().splitlines()]
-    return [p for p in points if p is not None]
 
 
 # --- stage 3: benchmark ---------------------------------------------------------------------------

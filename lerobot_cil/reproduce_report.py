@@ -11,6 +11,9 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_cil.recipes import dataset_of, recipe
+from lerobot_cil.train_log import training_curve
+
 # The paper's Table 1 (Codevilla et al., ICRA 2018): success rate % in Town 1 / Town 2, then
 # km per infraction in Town 1 / Town 2. CARLA, 50 start-goal pairs at least 1 km apart per town.
 PAPER: dict[str, tuple[float, float, float, float]] = {
@@ -147,8 +150,6 @@ def _frames(out: Path, name: str) -> int | None:
 
 
 def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str, float]) -> dict[str, Any]:
-    from lerobot_cil.reproduce import dataset_of, recipe, training_curve
-
     agents: dict[str, Any] = {}
     for agent in ("expert", *rows):
         entry: dict[str, Any] = {"label": LABELS[agent]}
@@ -319,8 +320,6 @@ def plot_training(out: Path, rows: tuple[str, ...], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from lerobot_cil.reproduce import training_curve
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for row in rows:

@@ -12,9 +12,11 @@ import pytest
 pytest.importorskip("panda3d")
 
 from lerobot_cil import reproduce
+from lerobot_cil.recipes import collect_specs, dataset_of, recipe
 from lerobot_cil.reproduce_report import PAPER, aggregate, mcnemar_exact, paired_claims, wilson_interval
 from lerobot_cil.sim.env import CilTownEnv
 from lerobot_cil.sim.world import GOAL_COLUMNS, goal_in_car_frame
+from lerobot_cil.train_log import parse_loss_line, training_curve
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
@@ -48,7 +50,7 @@ def test_recipe_parses_as_a_train_pipeline_config(row, tmp_path):
     assert policy.image_module == ("shallow" if row == "shallow" else "paper")
     if row == "goal_conditional":
         assert tuple(policy.goal_columns) == GOAL_COLUMNS
-    data = reproduce.dataset_of(row)
+    data = dataset_of(row)
     assert data["goal_columns"] == (row == "goal_conditional")  # the others: the contract's state
     assert data["town"] == "town1" and data["weather"] == "train"
     assert data["noise_fraction"] == (0.0 if row == "no_noise" else 0.1)
@@ -59,7 +61,7 @@ def test_recipe_parses_as_a_train_pipeline_config(row, tmp_path):
 def test_collect_settings_are_valid_collect_flags(profile, tmp_path):
     from lerobot_cil.sim import collect
 
-    for spec in reproduce.collect_specs().values():
+    for spec in collect_specs().values():
         args = collect.parse_args(reproduce.collect_argv(spec, reproduce.PROFILES[profile], tmp_path / "d"))
         assert args.town == "town1" and args.weather == "train"
         assert args.goal_columns == ("true" if spec["name"] == "town1_goal" else "false")
@@ -109,10 +111,10 @@ def test_reproduce_benchmarks_through_the_benchmark_commands_own_path(tmp_path):
 
 def test_parse_loss_line():
     line = "INFO 2026-12-12 11:00:00 ot_train.py:641 step:12K smpl:384K ep:800 epch:3.10 loss:0.153 grdn:1.2"
-    assert reproduce.parse_loss_line(line) == (12000, 0.153)
+    assert parse_loss_line(line) == (12000, 0.153)
     small = "step:3 smpl:12 ep:0 epch:0.25 loss:1.099 mse_steering.pos:0.5"
-    assert reproduce.parse_loss_line(small) == (3, 1.099)
-    assert reproduce.parse_loss_line("Creating dataset") is None
+    assert parse_loss_line(small) == (3, 1.099)
+    assert parse_loss_line("Creating dataset") is None
 
 
 def test_wilson_interval_on_known_values():
@@ -207,7 +209,7 @@ def test_tiny_profile_end_to_end(tiny_run):
     assert results["agents"]["expert"]["town1"]["success_rate"] == 100.0  # the ceiling drives
     for row in rows:
         assert results["agents"][row]["final_loss"] is not None
-        assert reproduce.training_curve(out / "train" / f"{row}.log")  # the curve comes from the log
+        assert training_curve(out / "train" / f"{row}.log")  # the curve comes from the log
     assert results["map_agent"] == "branched"
     table = (out / "table.md").read_text().splitlines()
     for label in ("Ours branched", "Goal-conditional", "Expert (ceiling)"):
@@ -298,7 +300,7 @@ def test_a_stopped_training_row_resumes_from_its_checkpoint(tiny_run, tmp_path):
     assert reproduce.trained_steps(run) == 2
     log = run.with_suffix(".log")
     assert "'resume': True" in log.read_text()  # stock lerobot-train resumed ...
-    steps = [step for step, _ in reproduce.training_curve(log)]
+    steps = [step for step, _ in training_curve(log)]
     assert steps == [1, 2, 2]  # ... at step 1, and the log goes on
 
 
@@ -323,12 +325,10 @@ def test_profile_policy_overrides_name_fields_of_every_rows_policy(profile, tmp_
     p = reproduce.PROFILES[profile]
     for row in p.rows:
         command = reproduce.fresh_train_command(row, p, tmp_path / "data", tmp_path / row)
-        assert command[1] == f"--config_path={reproduce.RECIPES / f'{row}.json'}"
+        assert command[1] == f"--config_path={RECIPES / f'{row}.json'}"
         assert f"--steps={p.steps}" in command
         assert command[len(command) - len(p.train_args) :] == list(p.train_args)
-        names = {
-            f.name for f in fields(PreTrainedConfig.get_choice_class(reproduce.recipe(row)["policy"]["type"]))
-        }
+        names = {f.name for f in fields(PreTrainedConfig.get_choice_class(recipe(row)["policy"]["type"]))}
         for flag in p.train_args:
             key, _, value = flag.removeprefix("--").partition("=")
             assert key.startswith("policy.") and key.removeprefix("policy.") in names, flag
