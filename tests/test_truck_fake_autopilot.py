@@ -309,3 +309,38 @@ def test_cli_main_serves_and_stops():
     assert fake_autopilot.main(["--url=udpin:127.0.0.1:0", "--duration_s=0.2", "--sticks=sine"]) == 0
     with pytest.raises(ValueError, match="unknown --sticks"):
         fake_autopilot.main(["--url=udpin:127.0.0.1:0", "--sticks=zigzag"])
+
+
+def test_boot_in_initial_mode_then_the_mode_switch_as_rover_does():
+    """Rover boots in INITIAL_MODE; the mode switch has no position yet, so its first valid
+    reading counts as a change and sets the mode (as SITL does with rover.param)."""
+    params = read_param_file(ROVER_PARAM_FILE)  # INITIAL_MODE 4 (HOLD); MODE1 HOLD, MODE6 MANUAL
+    with FakeRover(params=params, radio={8: 1800}, heartbeat_s=0.2) as rover:
+        assert rover.mode == HOLD
+        assert wait_until(lambda: rover.mode == MANUAL, 1.0)
+    with FakeRover(params={**params, "INITIAL_MODE": 0}, radio={8: 1000}, heartbeat_s=0.2) as rover:
+        assert rover.mode == MANUAL
+        assert wait_until(lambda: rover.mode == HOLD, 1.0)
+
+
+def test_the_cli_loads_a_parameter_file(tmp_path, capsys):
+    params = tmp_path / "truck.param"
+    params.write_text("RC_OVERRIDE_TIME,0.5\nFS_GCS_ENABLE 1 # on\n")
+    loaded = {}
+
+    class Recorder(FakeRover):
+        def start(self):
+            loaded.update(self.params)
+            return super().start()
+
+    original = fake_autopilot.FakeRover
+    fake_autopilot.FakeRover = Recorder
+    try:
+        args = ["--url=udpin:127.0.0.1:0", "--duration_s=0.1", f"--params={params}", "--gcs_sysid=245"]
+        assert fake_autopilot.main(args) == 0
+    finally:
+        fake_autopilot.FakeRover = original
+    assert (
+        loaded["RC_OVERRIDE_TIME"] == 0.5 and loaded["FS_GCS_ENABLE"] == 1 and loaded["MAV_GCS_SYSID"] == 245
+    )
+    assert fake_autopilot.main(["--url=udpin:127.0.0.1:0", f"--params={tmp_path / 'none'}"]) == 2

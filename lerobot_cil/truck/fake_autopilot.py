@@ -19,7 +19,10 @@ source and checked against its SITL (tests/test_truck_sitl.py):
   (FS_GCS_ENABLE) fires FS_GCS_TIMEOUT s after GCS was last seen, never before it was seen once.
 - The mode switch (MODE_CH, 6 positions onto MODE1..MODE6) acts only when its position changes
   (after 200 ms of debounce) and only with valid RC input: a mode set over MAVLink stays until
-  the switch is moved.
+  the switch is moved. At boot the mode is INITIAL_MODE until the switch's first valid reading,
+  which counts as a change.
+- RC_OPTIONS bit 0 ignores the receiver, bit 1 the overrides; receiver frames flagged failsafe
+  (`receiver_failsafe`, as SBUS sends them) are no input at all unless bit 2 is set.
 - SERVO_OUTPUT_RAW: steering follows the steering input (RCMAP_ROLL) except in HOLD; throttle
   (RCMAP_THROTTLE) follows its input only when armed and in MANUAL.
 - Speed: a first-order model driven by the throttle output. VFR_HUD.groundspeed reports it only
@@ -77,6 +80,8 @@ MAV_PARAM_TYPE_REAL32 = 9
 NUM_RC_CHANNELS = 16  # ArduPilot's RC input; the override message carries 18
 RC_CHANNELS_FIELDS = 18
 FAILSAFE_THROTTLE, FAILSAFE_GCS = 1, 4  # Rover/defines.h failsafe_event bits
+# RC_OPTIONS bits (RC_Channels::Option)
+IGNORE_RECEIVER, IGNORE_OVERRIDES, IGNORE_FAILSAFE = 1 << 0, 1 << 1, 1 << 2
 SWITCH_DEBOUNCE_S = 0.2
 RADIO_TIMEOUT_S = 0.5  # Rover/radio.cpp: no valid RC input for this long is a radio failsafe
 MAVLINK_ID_WHEEL_DISTANCE = 9000  # ArduPilot streams it in EXTRA1 and refuses to set its interval
@@ -98,6 +103,12 @@ DEFAULT_PARAMS: dict[str, float] = {
     "MODE_CH": 8,
     **{f"MODE{i}": 0 for i in range(1, 7)},
     "INITIAL_MODE": 0,
+    "RC_OPTIONS": 32,  # bit 5, "arming check throttle for 0 input" (ArduPilot's default)
+    # Radio calibration (RCn_*): ArduPilot's defaults, with RC1/RC3 as its SITL defaults file
+    # sets them and the 30 µs dead zone Rover gives its steering and throttle inputs.
+    **{f"RC{i}_{k}": v for i in range(1, 17) for k, v in (("MIN", 1100), ("TRIM", 1500), ("MAX", 1900))},
+    **{f"RC{i}_{k}": 0 for i in range(1, 17) for k in ("REVERSED", "DZ")},
+    **{f"RC{i}_{k}": v for i in (1, 3) for k, v in (("MIN", 1000), ("MAX", 2000), ("DZ", 30))},
     "RSSI_TYPE": 0,
     "WENC_TYPE": 0,
     "WENC2_TYPE": 0,
@@ -142,7 +153,7 @@ class FakeRover:
         radio: dict[int, int] | None = None,
         radio_script: Callable[[float], dict[int, int]] | None = None,
         armed: bool = True,
-        mode: str = "MANUAL",
+        mode: str | None = None,
         firmware: tuple[int, int, int] = (4, 7, 0),
         gps: bool = True,
         max_speed: float = 8.0,
@@ -166,9 +177,16 @@ class FakeRover:
             self._radio[ch - 1] = pwm
         self.radio_script = radio_script
         self.radio_lost = False  # the transmitter is off and the receiver sends no pulses
+        # The transmitter is off and the receiver sends frames flagged "failsafe" with these
+        # channel values (SBUS, FPort, CRSF): ArduPilot drops them as input unless RC_OPTIONS
+        # bit 2 (AP_RCProtocol_Backend::add_input), so without it the last values stay.
+        self.receiver_failsafe: dict[int, int] | None = None
         self.rssi = 200  # reported in RC_CHANNELS when RSSI_TYPE is set (0..254)
         self.armed = armed
-        self.mode = ROVER_MODES[mode]
+        # Rover boots in INITIAL_MODE; the mode switch has no position yet (-1), so its first
+        # valid reading is a change and sets the mode (Rover::init_ardupilot, RC_Channel::
+        # read_mode_switch). `mode` instead starts it later: in that mode, the switch read.
+        self.mode = ROVER_MODES[mode] if mode is not None else int(self.params["INITIAL_MODE"])
         self.gps = gps
         self.max_speed = max_speed
         self.speed_tau_s = speed_tau_s
@@ -178,6 +196,7 @@ class FakeRover:
         self.mute = False  # ...or a broken wire from it: it hears, but nothing it sends arrives
         self.speed = 0.0
         self.distance = 0.0  # what a wheel encoder would have counted, metres
+        self.encoder_wired = True  # False: WENC_TYPE set, but the encoder never counts
         self._updated_at: float | None = None
         self.received: list[ReceivedOverride] = []
         self.sent_at: dict[str, float] = {}  # time.perf_counter() each stream was last sent
@@ -194,9 +213,10 @@ class FakeRover:
         self._fs_bits = 0
         self._fs_triggered = 0
         self._fs_start = 0.0
-        # The mode switch as read at boot: `mode` is where the vehicle is now (set by that
-        # switch, or since by MAVLink or a failsafe); only moving the switch changes it.
-        self._switch_position = mode_switch_position(self._radio[int(self.params["MODE_CH"]) - 1])
+        # `mode` given: the switch was read (the vehicle is where it, MAVLink or a failsafe put
+        # it); only moving the switch changes it.
+        switch = mode_switch_position(self._radio[int(self.params["MODE_CH"]) - 1])
+        self._switch_position = switch if mode is not None else None
         self._switch_pending: tuple[int, float] | None = None
         self._intervals = {
             "HEARTBEAT": heartbeat_s,
@@ -326,7 +346,14 @@ class FakeRover:
 
     def _read_radio(self, now: float) -> None:
         """RC_Channels::read_input: inputs change only on a new receiver frame or new overrides."""
+        options = int(self.params.get("RC_OPTIONS", 0))
         receiver = None if self.radio_lost else self._radio_now(now)
+        if receiver is not None and self.receiver_failsafe is not None:
+            if options & IGNORE_FAILSAFE:
+                for ch, pwm in self.receiver_failsafe.items():
+                    receiver[ch - 1] = pwm
+            else:
+                receiver = None  # not new input: HAL keeps the last values
         if receiver is not None:
             self._receiver_seen = True
             self._last_receiver = receiver
@@ -334,10 +361,10 @@ class FakeRover:
             return
         self._new_overrides = False
         self._last_valid_rc = now
-        for i in range(NUM_RC_CHANNELS):
-            if self._has_override(i, now):
+        for i in range(NUM_RC_CHANNELS):  # RC_Channel::update
+            if self._has_override(i, now) and not options & IGNORE_OVERRIDES:
                 self._radio_in[i] = self._override[i]
-            elif self._receiver_seen:
+            elif self._receiver_seen and not options & IGNORE_RECEIVER:
                 self._radio_in[i] = self._last_receiver[i]
 
     def _is_gcs(self, sysid: int) -> bool:
@@ -613,7 +640,8 @@ class FakeRover:
             mav.global_position_int_send(t_ms, 0, 0, 0, 0, round(self.speed * 100), 0, 0, 0)
         elif name == "WHEEL_DISTANCE" and self.params.get("WENC_TYPE"):
             count = 2 if self.params.get("WENC2_TYPE") else 1
-            mav.wheel_distance_send((t_ms * 1000), count, [self.distance] * count + [0.0] * (16 - count))
+            distance = self.distance if self.encoder_wired else 0.0
+            mav.wheel_distance_send((t_ms * 1000), count, [distance] * count + [0.0] * (16 - count))
         else:
             return False
         return True
@@ -644,9 +672,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--follow_switch", type=int, default=1000, help="pulse on channel 6 (µs)")
     parser.add_argument("--engage_switch", type=int, default=2000, help="pulse on channel 7 (µs)")
     parser.add_argument("--mode_switch", type=int, default=1800, help="pulse on channel 8 (µs)")
-    parser.add_argument("--fs_gcs_enable", type=int, default=0, help="FS_GCS_ENABLE")
-    parser.add_argument("--rc_override_time", type=float, default=3.0, help="RC_OVERRIDE_TIME (s)")
-    parser.add_argument("--gcs_sysid", type=int, default=255, help="MAV_GCS_SYSID")
+    parser.add_argument(
+        "--params",
+        help="a parameter file to load at boot, as on the truck (hardware/ardupilot/rover.param); "
+        "without it, ArduPilot's defaults",
+    )
+    parser.add_argument("--fs_gcs_enable", type=int, help="FS_GCS_ENABLE (over --params)")
+    parser.add_argument("--rc_override_time", type=float, help="RC_OVERRIDE_TIME in s (over --params)")
+    parser.add_argument("--gcs_sysid", type=int, help="MAV_GCS_SYSID (over --params)")
     add_bool_flag(parser, "--wheel_encoder", help="report WHEEL_DISTANCE (WENC_TYPE 1, 10 Hz)")
     add_bool_flag(parser, "--no_gps", help="no GPS: VFR_HUD groundspeed reads 0 (indoors)")
     add_bool_flag(parser, "--disarmed", help="start disarmed")
@@ -655,11 +688,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    params = {
-        "FS_GCS_ENABLE": args.fs_gcs_enable,
-        "RC_OVERRIDE_TIME": args.rc_override_time,
-        "MAV_GCS_SYSID": args.gcs_sysid,
-    }
+    try:
+        params = read_param_file(args.params) if args.params else {}
+    except OSError as e:
+        print(f"cannot read --params {args.params}: {e}")
+        return 2
+    flags = {"FS_GCS_ENABLE": args.fs_gcs_enable, "RC_OVERRIDE_TIME": args.rc_override_time}
+    params.update({k: v for k, v in {**flags, "MAV_GCS_SYSID": args.gcs_sysid}.items() if v is not None})
     if args.wheel_encoder:
         params.update(WENC_TYPE=1, MAV3_EXTRA1=10)
     rover = FakeRover(
