@@ -1,6 +1,7 @@
 """`lerobot-cil truck-check` against the fake autopilot and a real ArduPilot Rover (SITL), with a
 good parameter set (hardware/ardupilot/rover.param) and bad ones."""
 
+import math
 import threading
 import time
 from contextlib import contextmanager
@@ -21,6 +22,8 @@ ROWS = (
     "firmware version",
     "GCS sysid matches",
     "RC override time",
+    "RC options",
+    "radio calibration",
     "failsafe actions",
     "overrides applied",
     "RCMAP/stick-copy channels",
@@ -32,17 +35,33 @@ ROWS = (
     "no other GCS on our sysid",
     "speed source",
     "I/O thread priority",
+    "mode for connect()",
+    "transmitter off shows",
     "cameras delivering",
 )
+HANDS_OFF_S = 4.0  # the driver keeps off the sticks while truck-check probes the overrides
+
+
+def driver(t: float) -> dict[int, int]:
+    return exercise_transmitter(t, hands_off_s=HANDS_OFF_S)
+
+
+def all_pass(found: dict[str, str]) -> bool:
+    """Every row passed; where the mode switch ended up is a note, not a failure."""
+    mode = "mode for connect()"
+    others = {name: result for name, result in found.items() if name != mode}
+    wanted = {name: "PASS" for name in ROWS if name not in (mode, "transmitter off shows")}
+    return others == wanted and found.get(mode) in ("PASS", "NOTE")
 
 
 def rows(output: str) -> dict[str, str]:
-    """check name -> PASS/FAIL, from the printed table."""
+    """check name -> PASS/FAIL/NOT RUN/NOTE, from the printed table."""
     found = {}
     for line in output.splitlines():
         for name in ROWS:
             if line.startswith(name + " ") and name not in found:
-                found[name] = line[len(name) :].split()[0]
+                rest = line[len(name) :].split()
+                found[name] = "NOT RUN" if rest[:2] == ["NOT", "RUN"] else rest[0]
     return found
 
 
@@ -56,15 +75,15 @@ def truck_check(url: str, *flags: str, capsys) -> tuple[int, str]:
 def test_truck_check_passes_a_well_set_up_truck(capsys):
     params = dict(GOOD)  # rover.param: WENC_TYPE 1 (the fake's encoder counts what it drives)
     with (
-        FakeRover(params=params, radio_script=exercise_transmitter, heartbeat_s=0.2) as rover,
+        FakeRover(params=params, radio_script=driver, heartbeat_s=0.2) as rover,
         FrameServer(0, {"center": pattern_source(200, 88)}, fps=30) as frames,
     ):
         cams = zmq_cameras_cli(frames.port, names=("center",))
         code, out = truck_check(f"udpout:127.0.0.1:{rover.port}", f"--robot.cameras={cams}", capsys=capsys)
         assert rover.overridden() == []  # it let go
     assert code == 0, out
-    assert rows(out) == dict.fromkeys(ROWS, "PASS"), out
-    assert "17 passed, 0 failed" in out
+    assert all_pass(rows(out)), out
+    assert "0 failed or not run" in out
 
 
 def test_truck_check_fails_a_badly_set_up_truck_and_says_how_to_fix_it(capsys):
@@ -79,7 +98,7 @@ def test_truck_check_fails_a_badly_set_up_truck_and_says_how_to_fix_it(capsys):
         "WENC_TYPE": 0,
     }
     still = {5: 1000, 6: 1000, 7: 2000}  # the driver does not flip the switches
-    script = lambda t: {**exercise_transmitter(t), **still}  # noqa: E731
+    script = lambda t: {**driver(t), **still}  # noqa: E731
     with FakeRover(params=bad, radio_script=script, gps=False, firmware=(3, 5, 0), heartbeat_s=0.2) as rover:
         ground = import_mavutil().mavlink_connection(
             f"udpout:127.0.0.1:{rover.port}", source_system=255, source_component=190
@@ -127,6 +146,49 @@ def test_truck_check_fails_a_badly_set_up_truck_and_says_how_to_fix_it(capsys):
         assert fix in out, fix
 
 
+def test_truck_check_never_overrides_a_truck_that_could_move(capsys):
+    """Armed in MANUAL the override probe is not run (it would hold ch1/ch3); a stick that moves
+    during the probe ends it at once; a radio calibration that disagrees is a FAIL with its fix."""
+    centred = {1: 1500, 2: 1500, 3: 1500, 4: 1500, 5: 1000, 6: 1000, 7: 2000, 8: 1800}
+    with FakeRover(params={**GOOD, "RC3_TRIM": 1600}, radio=centred, heartbeat_s=0.2) as rover:
+        code, out = truck_check(
+            f"udpout:127.0.0.1:{rover.port}", "--robot.cameras={}", "--duration_s=1", capsys=capsys
+        )
+        assert not [
+            r for r in rover.received if r.values[0] not in (0, 65535) or r.values[2] not in (0, 65535)
+        ]
+    assert code == 1 and rows(out)["overrides applied"] == "NOT RUN", out
+    assert "armed in MANUAL, where overriding could move the truck" in out and "disarm" in out
+    assert rows(out)["radio calibration"] == "FAIL" and "RC3_TRIM 1600 ± RC3_DZ 30" in out
+    # A driver moving the steering stick: overrides the autopilot ignores (MAV_GCS_SYSID 254)
+    # keep the probe waiting, and the stick ends it.
+    weaving = lambda t: {**centred, 2: round(1500 + 300 * math.sin(2 * math.pi * t))}  # noqa: E731
+    with FakeRover(params={**GOOD, "MAV_GCS_SYSID": 254}, radio_script=weaving, armed=False) as rover:
+        code, out = truck_check(
+            f"udpout:127.0.0.1:{rover.port}", "--robot.cameras={}", "--duration_s=1", capsys=capsys
+        )
+    assert rows(out)["overrides applied"] == "NOT RUN", out
+    assert "a stick moved during the probe; released" in out
+
+
+def test_truck_check_asks_for_the_transmitter_off_and_sees_an_sbus_failsafe_only_with_rc_options_bit_2(
+    capsys,
+):
+    flags = ("--robot.cameras={}", "--duration_s=1", "--transmitter_off_check=true", "--transmitter_off_s=2")
+    for options, shows in ((32, False), (36, True)):
+        with FakeRover(params={**GOOD, "RC_OPTIONS": options}, radio_script=driver, armed=False) as rover:
+            timer = threading.Timer(2.5, lambda r=rover: setattr(r, "receiver_failsafe", {3: 900, 4: 900}))
+            timer.start()
+            try:
+                _, out = truck_check(f"udpout:127.0.0.1:{rover.port}", *flags, capsys=capsys)
+            finally:
+                timer.cancel()
+        assert "Switch the transmitter OFF now" in out
+        assert rows(out)["transmitter off shows"] == ("PASS" if shows else "FAIL"), out
+        if not shows:
+            assert "RC_OPTIONS bit 2 (+4)" in out and "do not drive" in out
+
+
 def _forward_heartbeat(conn) -> None:
     """What ArduPilot does with a ground station's HEARTBEAT: it forwards it to the other ports."""
     mav = conn.mav
@@ -144,7 +206,7 @@ def exercising(sitl: Sitl):
     def run() -> None:
         t0 = time.monotonic()
         while not stop.is_set():
-            for ch, pwm in exercise_transmitter(time.monotonic() - t0).items():
+            for ch, pwm in driver(time.monotonic() - t0).items():
                 sitl.transmitter.set(ch, pwm)
             time.sleep(0.02)
 
@@ -168,7 +230,7 @@ def test_truck_check_on_arduPilot_with_rover_param_and_with_its_defaults(capsys)
     ):
         code, out = truck_check(sitl.companion_url, "--robot.cameras={}", capsys=capsys)
     assert code == 0, out
-    assert rows(out) == dict.fromkeys(ROWS, "PASS"), out
+    assert all_pass(rows(out)), out
     with Sitl(radio=list(SITL_RADIO)) as sitl, exercising(sitl):  # ArduPilot's defaults: not for this truck
         code, out = truck_check(sitl.companion_url, "--robot.cameras={}", capsys=capsys)
     assert code == 1

@@ -77,7 +77,7 @@ def truck():
     radio = {5: 1000, 6: 1000, 7: 2000}  # command switch low (left), follow switch off, engage switch up
     with (
         FakeRover(
-            radio=radio, radio_script=sticks, heartbeat_s=0.2, params={"RC_OVERRIDE_TIME": -1}
+            radio=radio, radio_script=sticks, heartbeat_s=0.2, params={"RC_OVERRIDE_TIME": 60}
         ) as rover,
         FrameServer(0, {n: pattern_source(200, 88, i) for i, n in enumerate(CAMERA_NAMES)}, fps=30) as frames,
     ):
@@ -242,6 +242,6 @@ def test_lerobot_rollout_drives_with_a_cil_policy(truck, recorded, tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
-    assert "driver takeover #1: policy disengaged" in output, output[-4000:]
+    assert "driver takeover #1: the companion stops driving" in output, output[-4000:]
     assert "overrides released" in output
     assert rover.overridden() == []

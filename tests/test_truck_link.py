@@ -28,7 +28,7 @@ DRIVE = {"steering.pos": 0.5, "throttle.pos": 0.3}
 
 @pytest.fixture
 def rover():
-    with FakeRover(params={"RC_OVERRIDE_TIME": -1}, radio=RADIO, heartbeat_s=0.2) as r:
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2) as r:
         yield r
 
 

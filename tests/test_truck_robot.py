@@ -41,8 +41,9 @@ RADIO = {1: 1500, 2: 1500, 3: 1500, 4: 1500, 5: 1000, 6: 1000, 7: 2000, 8: 1800}
 
 @pytest.fixture
 def rover():
-    # RC_OVERRIDE_TIME -1: overrides never expire, so a released channel was released by us.
-    with FakeRover(params={"RC_OVERRIDE_TIME": -1}, radio=RADIO, heartbeat_s=0.2) as r:
+    # RC_OVERRIDE_TIME 60 s: overrides do not expire in a test, so a released channel was released
+    # by us (connect() refuses -1, "never expire").
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2) as r:
         yield r
 
 
@@ -73,6 +74,17 @@ def drive_for(robot: TraxxasRobot, seconds: float, action=DRIVE) -> None:
     while time.monotonic() < end:
         robot.send_action(action)
         time.sleep(0.02)
+
+
+def drive_and_observe(robot: TraxxasRobot, seconds: float, action: dict) -> list[float]:
+    """A policy loop at 20 Hz: each step an action, then an observation; the speeds seen."""
+    speeds = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        robot.send_action(action)
+        speeds.append(robot.get_observation()["speed.vel"])
+        time.sleep(0.05)
+    return speeds
 
 
 @contextmanager
@@ -387,10 +399,15 @@ def test_connect_accepts_a_gcs_sysid_range_and_refuses_rc_override_time_0():
 
 def test_connect_never_leaves_hold_and_says_which_way_to_flip():
     params = read_param_file(ROVER_PARAM_FILE)  # channel 8: HOLD / MANUAL / MANUAL
-    with FakeRover(params=params, radio={**RADIO, 8: 1000}, mode="HOLD", heartbeat_s=0.2) as rover:
-        with pytest.raises(
-            TruckSetupError, match=r"in HOLD, not MANUAL: flip the mode switch \(now at HOLD\) to MANUAL"
-        ):
+    switch_at_hold = r"reads 1000 µs: position 1, which selects MODE1 = HOLD, not MANUAL.*flip it to MANUAL"
+    # A ground station set MANUAL while the switch sat at HOLD: the switch could not stop the truck.
+    with FakeRover(params=params, radio={**RADIO, 8: 1000}, mode="MANUAL", heartbeat_s=0.2) as rover:
+        with pytest.raises(TruckSetupError, match=switch_at_hold):
+            make_robot(rover).connect()
+        assert rover.mode == 0
+    with FakeRover(params=params, radio={**RADIO, 8: 1000}, heartbeat_s=0.2) as rover:
+        assert wait_until(lambda: rover.mode == 4, 1.0)  # booted into HOLD by the switch
+        with pytest.raises(TruckSetupError, match=switch_at_hold):
             make_robot(rover).connect()
         assert rover.mode == 4  # the companion did not touch it
         rover.set_radio(8, 1800)
@@ -411,7 +428,8 @@ def test_connect_never_leaves_hold_and_says_which_way_to_flip():
     with (
         FakeRover(params=params, radio=RADIO, mode="HOLD", heartbeat_s=0.2) as rover,  # HOLD by a failsafe
         pytest.raises(
-            TruckSetupError, match=r"flip the mode switch away and back to MANUAL \(it is at MANUAL"
+            TruckSetupError,
+            match=r"in HOLD, not MANUAL, with the mode switch at MANUAL already: flip the mode switch away and back",
         ),
     ):
         make_robot(rover).connect()
@@ -484,7 +502,7 @@ def test_observation_speed_and_command(rover, robot):
 
 
 def test_speed_from_the_wheel_encoder_indoors_and_a_warning_when_speed_stays_0(caplog):
-    wheel = {"RC_OVERRIDE_TIME": -1, "WENC_TYPE": 1, "MAV3_EXTRA1": 10}
+    wheel = {"RC_OVERRIDE_TIME": 60, "WENC_TYPE": 1, "MAV3_EXTRA1": 10}
     with FakeRover(params=wheel, radio=RADIO, gps=False, heartbeat_s=0.2) as rover:
         robot = make_robot(rover, watchdog_s=1.0)  # speed_source auto
         robot.connect()
@@ -492,15 +510,12 @@ def test_speed_from_the_wheel_encoder_indoors_and_a_warning_when_speed_stays_0(c
         assert robot.get_observation()["speed.vel"] == pytest.approx(rover.speed, rel=0.3, abs=0.3)
         assert rover.speed > 1.0
         robot.disconnect()
-    with FakeRover(params={"RC_OVERRIDE_TIME": -1}, radio=RADIO, gps=False, heartbeat_s=0.2) as rover:
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, gps=False, heartbeat_s=0.2) as rover:
         robot = make_robot(rover, watchdog_s=1.0)
         robot.connect()
         with caplog.at_level(logging.WARNING):
-            end = time.monotonic() + 2.6
-            while time.monotonic() < end:
-                robot.send_action({"steering.pos": 0.0, "throttle.pos": 0.4})
-                assert robot.get_observation()["speed.vel"] == 0.0  # groundspeed without GPS
-                time.sleep(0.05)
+            speeds = drive_and_observe(robot, 2.6, {"steering.pos": 0.0, "throttle.pos": 0.4})
+        assert set(speeds) == {0.0}  # groundspeed without GPS
         assert "for 2 s but speed.vel (groundspeed) reads 0: groundspeed needs a GPS fix" in caplog.text
         robot.disconnect()
 
@@ -551,3 +566,128 @@ def test_a_hung_companion_is_covered_by_the_autopilot():
         with pytest.raises(ConnectionError, match="link to the autopilot died"):
             robot.send_action(DRIVE)
         robot.disconnect()
+
+
+def test_the_mode_switch_at_hold_stops_the_companion_even_while_the_mode_stays_manual():
+    params = read_param_file(ROVER_PARAM_FILE)
+    with FakeRover(params={**params, "RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2) as rover:
+        assert wait_until(lambda: rover.mode == 0, 1.0)
+        robot = make_robot(rover)
+        robot.connect()
+        with driving(robot):
+            assert wait_until(lambda: rover.overridden() == [1, 3], 1.0)
+            rover._read_mode_switch = lambda now: None  # ArduPilot does not act (a GCS set MANUAL again)
+            rover.set_radio(8, 1000)
+            assert wait_until(lambda: released(rover), 0.1 + 0.1 + robot.config.safe_neutral_s + SLACK_S)
+        assert (
+            rover.mode == 0 and robot.disengaged == f"{safety.NOT_DRIVING_MODE}: the mode switch selects HOLD"
+        )
+        robot.disconnect()
+
+
+@pytest.mark.parametrize(
+    "params, message",
+    [
+        (
+            {"RC3_TRIM": 1600},
+            r"throttle_pwm\.centre=1500 is outside ArduPilot's neutral 1570\.\.1630 \(RC3_TRIM 1600 ± RC3_DZ 30\)",
+        ),
+        ({"RC1_REVERSED": 1}, r"RC1_REVERSED is 1 but --robot\.steering_pwm\.reversed=false.*reversed=true"),
+        ({"RC3_MAX": 1900}, r"--robot\.throttle_pwm\.high=2000 but RC3_MAX is 1900"),
+        (
+            {"RC_OVERRIDE_TIME": -1},
+            r"RC_OVERRIDE_TIME is -1 on the autopilot: it never lets an override expire",
+        ),
+        ({"RC_OPTIONS": 34}, r"RC_OPTIONS is 34, with bit 1 set: Ignore MAVLink Overrides.*RC_OPTIONS 32"),
+        ({"RC_OPTIONS": 33}, r"bit 0 set: Ignore RC Receiver"),
+        ({"MODE_CH": 0}, r"MODE_CH is 0: the autopilot has no mode switch"),
+    ],
+)
+def test_connect_refuses_a_radio_calibration_or_override_setting_it_cannot_drive_with(params, message):
+    with FakeRover(params=params, radio=RADIO, heartbeat_s=0.2) as rover:
+        with pytest.raises(TruckSetupError, match=message):
+            make_robot(rover).connect()
+        assert rover.received == []
+
+
+def test_a_stalled_io_thread_is_a_link_fault_and_the_truck_is_made_safe(rover, robot):
+    assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
+    robot.link.telemetry.handle = lambda msg: time.sleep(3600)  # blocked, not failed
+    t = time.perf_counter()
+    with pytest.raises(LinkFault, match="MAVLink I/O thread stalled: no wake-up for"):
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            robot.send_action(DRIVE)
+            time.sleep(0.02)
+    assert time.perf_counter() - t < 0.3 + 0.2 + SLACK_S
+    assert wait_until(lambda: released(rover), robot.config.safe_neutral_s + SLACK_S)
+    assert saw_neutral_after(rover, t)
+
+
+def test_disconnect_holds_neutral_for_safe_neutral_s_before_the_release(rover):
+    robot = make_robot(rover, safe_neutral_s=0.3)
+    robot.connect()
+    drive_for(robot, 0.3)
+    t = time.perf_counter()
+    robot.disconnect()  # what lerobot-record does on a fault: no wait before it
+    neutral = [r.at for r in rover.received if r.at >= t and r.values[0] == 1500 and r.values[2] == 1500]
+    release = [r.at for r in rover.received if r.at >= t and r.values[0] == 0 and r.values[2] == 0]
+    assert neutral and release and max(neutral) < min(release)
+    assert min(release) - min(neutral) >= 0.3 - 0.03
+    assert released(rover)
+
+
+def test_an_sbus_receiver_failsafe_shows_only_with_rc_options_bit_2():
+    """SBUS frames flagged failsafe are no input for ArduPilot: while the companion overrides,
+    RC_CHANNELS keeps the last sticks and nothing reports the loss. With RC_OPTIONS bit 2 the
+    receiver's failsafe values (900 µs on ch3/ch4) come through and the companion stops."""
+    for options, stops in ((32, False), (36, True)):
+        with FakeRover(
+            params={"RC_OVERRIDE_TIME": 60, "RC_OPTIONS": options}, radio=RADIO, heartbeat_s=0.2
+        ) as rover:
+            robot = make_robot(rover, watchdog_s=1.0)
+            robot.connect()
+            assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
+            rover.receiver_failsafe = {3: 900, 4: 900}
+            drive_for(robot, 0.6)
+            assert (robot.disengaged or "").startswith(safety.RECEIVER_FAILSAFE) is stops
+            assert released(rover) is stops
+            robot.disconnect()
+
+
+def test_speed_warnings_need_fresh_data_and_auto_leaves_an_encoder_that_never_counts(caplog):
+    # A configured but unwired encoder (WHEEL_DISTANCE comes, it never counts) with a GPS moving.
+    params = {"RC_OVERRIDE_TIME": 60, "WENC_TYPE": 1, "MAV3_EXTRA1": 10}
+    with FakeRover(params=params, radio=RADIO, heartbeat_s=0.2) as rover:
+        rover.encoder_wired = False
+        robot = make_robot(rover, watchdog_s=1.0)
+        robot.connect()
+        with caplog.at_level(logging.WARNING):
+            speeds = drive_and_observe(robot, 3.0, {"steering.pos": 0.0, "throttle.pos": 0.4})
+        assert "the wheel encoder has counted nothing for 2 s while GPS groundspeed reads" in caplog.text
+        assert speeds[-1] == pytest.approx(rover.speed, rel=0.3)  # groundspeed now
+        robot.disconnect()
+    # RC_CHANNELS stale (the stream stopped): no "speed reads 0" advice from old throttle values.
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, gps=False, heartbeat_s=0.2) as rover:
+        robot = make_robot(rover, watchdog_s=1.0, rc_timeout_s=5.0)
+        robot.connect()
+        drive_for(robot, 0.3, {"steering.pos": 0.0, "throttle.pos": 0.4})
+        rover.send_rc_channels = False
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            drive_and_observe(robot, 2.6, {"steering.pos": 0.0, "throttle.pos": 0.4})
+        assert "speed.vel (groundspeed) reads 0" not in caplog.text
+        robot.disconnect()
+
+
+def test_the_receivers_failsafe_values_are_no_action_of_the_driver(rover):
+    teleop = TraxxasRC(TraxxasRCConfig(mavlink_url=f"udpout:127.0.0.1:{rover.port}", connect_timeout_s=3.0))
+    teleop.connect()
+    try:
+        rover.set_radio(4, 1250)
+        assert wait_until(lambda: teleop.get_action()["throttle.pos"] == -0.5, 2.0)
+        rover.set_radio(4, 900)  # below FS_THR_VALUE: the receiver lost the transmitter
+        assert wait_until(lambda: teleop.get_action() == {"steering.pos": 0.0, "throttle.pos": 0.0}, 2.0)
+        assert str(teleop) == "TraxxasRC"  # no "None TraxxasRC" in the logs
+    finally:
+        teleop.disconnect()

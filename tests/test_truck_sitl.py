@@ -91,13 +91,14 @@ def test_rover_param_loads_into_arduPilot_as_written():
         got = {name: sitl.get_param(name, timeout_s=1.0) for name in wanted}
         unknown = [n for n, v in got.items() if v is None]
         assert not unknown, f"rover.param names Rover 4.7 does not know: {unknown}"
-        # SITL's defaults file does not reach the per-port stream rates (MAVn_*); a ground
-        # station's "load from file" sets each parameter, as here.
-        for name in wanted:
-            if not math.isclose(got[name], wanted[name], abs_tol=1e-4):
-                sitl.set_param(name, wanted[name])
-        got = {name: sitl.get_param(name, timeout_s=1.0) for name in wanted}
-        assert {n: v for n, v in got.items() if not math.isclose(v, wanted[n], abs_tol=1e-4)} == {}
+        differ = {n: (got[n], v) for n, v in wanted.items() if not math.isclose(got[n], v, abs_tol=1e-4)}
+        # A defaults file is read before ArduPilot creates its MAVLink ports, whose MAVn_*
+        # parameters (AP_SUBGROUPVARPTR in GCS.cpp) are then loaded from storage only: on the
+        # truck a ground station's "load from file" (PARAM_SET, saved) sets them, as here.
+        assert set(differ) <= {"MAV3_EXTRA1"}, differ
+        for name in differ:
+            sitl.set_param(name, wanted[name])
+            assert sitl.get_param(name) == pytest.approx(wanted[name])
         assert sitl.wait(lambda s: s.custom_mode == MANUAL, 5.0)  # booted with the switch at MANUAL
 
 
@@ -190,9 +191,7 @@ def test_a_hung_companion_a_clean_exit_and_a_ground_station_on_the_gcs_sysid():
 def test_connect_refuses_hold_and_the_mode_switch_stops_and_disengages():
     with truck(mode_switch=1000) as sitl:  # the switch at HOLD (MODE1)
         assert sitl.wait(lambda s: s.custom_mode == HOLD, 5.0)
-        with pytest.raises(
-            TruckSetupError, match=r"in HOLD, not MANUAL: flip the mode switch \(now at HOLD\)"
-        ):
+        with pytest.raises(TruckSetupError, match=r"position 1, which selects MODE1 = HOLD, not MANUAL"):
             robot_for(sitl).connect()
         assert sitl.state().custom_mode == HOLD  # untouched
         sitl.transmitter.set(8, 1800)
@@ -313,3 +312,51 @@ def test_rc_telemetry_loss_heartbeat_loss_and_an_io_thread_failure_on_arduPilot(
             assert sitl.wait(lambda s: s.rc_channels[0] == STICK, robot.config.safe_neutral_s + SLACK_S)
             with pytest.raises(LinkFault, match="I/O thread failed"):
                 robot.send_action({"steering.pos": 0.6, "throttle.pos": 0.0})
+
+
+def test_connect_refuses_a_switch_at_hold_a_trim_off_neutral_and_overrides_that_never_expire():
+    """What the reviewer reproduced on ArduPilot: a ground station set MANUAL with the mode
+    switch at HOLD; RC3_TRIM 1600 made the companion's 1500 µs "neutral" reverse (servo3 1465)."""
+    with truck(mode_switch=1000) as sitl:
+        assert sitl.wait(lambda s: s.custom_mode == HOLD, 5.0)
+        sitl._send(lambda mav: mav.command_long_send(1, 1, 176, 0, 1, MANUAL, 0, 0, 0, 0, 0))
+        assert sitl.wait(lambda s: s.custom_mode == MANUAL, 3.0)  # the switch still reads HOLD
+        with pytest.raises(TruckSetupError, match=r"position 1, which selects MODE1 = HOLD, not MANUAL"):
+            robot_for(sitl).connect()
+        sitl.transmitter.set(8, 1800)
+        time.sleep(0.5)
+        for name, bad, good, message in (
+            (
+                "RC3_TRIM",
+                1600,
+                1500,
+                r"outside ArduPilot's neutral 1570\.\.1630 \(RC3_TRIM 1600 ± RC3_DZ 30\)",
+            ),
+            ("RC_OVERRIDE_TIME", -1, 0.5, r"RC_OVERRIDE_TIME is -1 on the autopilot: it never lets"),
+            ("RC_OPTIONS", 34, 32, r"RC_OPTIONS is 34, with bit 1 set: Ignore MAVLink Overrides"),
+        ):
+            sitl.set_param(name, bad)
+            with pytest.raises(TruckSetupError, match=message):
+                robot_for(sitl).connect()
+            sitl.set_param(name, good)
+        with connected(sitl) as robot:
+            drive(robot, 0.3, {"steering.pos": 0.6, "throttle.pos": 0.0})
+            assert rc(sitl, 1) == 1800
+
+
+def test_an_autopilot_that_closes_the_tcp_link_is_a_link_fault_at_once_without_spinning():
+    with truck() as sitl:
+        robot = robot_for(sitl)
+        robot.connect()
+        try:
+            drive(robot, 0.5, {"steering.pos": 0.3, "throttle.pos": 0.0})
+            clock = time.pthread_getcpuclockid(robot.link._thread.ident)  # the I/O thread's CPU time
+            sitl.process.kill()
+            t, cpu = time.monotonic(), time.clock_gettime(clock)
+            with pytest.raises(LinkFault, match="the autopilot closed the TCP connection"):
+                drive(robot, 2.0, {"steering.pos": 0.3, "throttle.pos": 0.0})
+            assert time.monotonic() - t < 0.5
+            time.sleep(1.0)
+            assert time.clock_gettime(clock) - cpu < 0.3  # it does not spin on the dead socket
+        finally:
+            robot.disconnect()

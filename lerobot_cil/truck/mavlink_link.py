@@ -19,6 +19,7 @@ import math
 import os
 import re
 import select
+import socket
 import termios
 import threading
 import time
@@ -215,6 +216,9 @@ class MavlinkLink:
         self._conn: Any = None
         self._rx_error_since: float | None = None
         self._rx_backoff_until = 0.0
+        self._eof = False  # the autopilot closed its end of a TCP link: never polled again
+        self.loop_at: float | None = None  # time.monotonic() of the I/O thread's last wake-up
+        self._rescue: threading.Thread | None = None  # makes the truck safe for a stuck I/O thread
         self.teleop_readers = 0  # `traxxas_rc` teleoperators reading the driver through this link
         # (time.perf_counter() when an override left, the 18 values) for latency measurement
         self.last_override_sent: tuple[float, list[int]] | None = None
@@ -283,12 +287,17 @@ class MavlinkLink:
     def close(self, final: Callable[[Any], None] | None = None) -> None:
         """Stop the thread; `final` runs on it last (e.g. sending the release)."""
         self._control = self._deadline = None
-        if self._thread is not None and self._thread.is_alive():
+        if self._rescue is not None:
+            self._rescue.join(timeout=2.0)
+        if self._thread is not None and self._thread.is_alive() and self._rescue is None:
             if final is not None:
                 self.send_final(final)
             self._stop.set()
             self.wake()
             self._thread.join(timeout=2.0)
+        elif self._rescue is not None and final is not None and self._conn is not None:
+            self._safe_send(final)  # the I/O thread is stuck: it would never run `final`
+            time.sleep(FINAL_LINGER_S)
         elif final is not None and self._conn is not None:
             self._safe_send(final)  # the I/O thread died: nobody else touches the connection now
             time.sleep(FINAL_LINGER_S)
@@ -298,6 +307,23 @@ class MavlinkLink:
             with contextlib.suppress(OSError):
                 os.close(fd)
         self._wake_r = self._wake_w = -1
+
+    def stalled_for(self) -> float:
+        """Seconds since the I/O thread last woke up (0 before its first wake-up). It wakes at
+        least once a control period, so a large value is a thread blocked somewhere."""
+        return 0.0 if self.loop_at is None else time.monotonic() - self.loop_at
+
+    def rescue_stalled(self) -> None:
+        """The I/O thread is stuck (blocked, not failed): send neutral, then release, from a
+        thread of our own, and stop the stuck one should it ever wake. Best effort: the stuck
+        thread may be stuck in the port itself."""
+        if self._rescue is not None:
+            return
+        self._stop.set()
+        self._rescue = threading.Thread(
+            target=self._emergency_stop, name=f"mavlink-rescue {self.url}", daemon=True
+        )
+        self._rescue.start()
 
     def send_final(self, final: Callable[[Any], None]) -> None:
         """Run `final` on the I/O thread and give the autopilot time to read it: ArduPilot's
@@ -334,6 +360,11 @@ class MavlinkLink:
         self._deadline = deadline
         self._control = callback
         self.wake()
+
+    @property
+    def overriding(self) -> bool:
+        """Whether the last override sent held pulses (not a release)."""
+        return self._overriding
 
     def wake(self) -> None:
         """Send the override now instead of at the next tick (keeps action -> bytes latency low)."""
@@ -379,13 +410,14 @@ class MavlinkLink:
 
     def read_params(self, names: list[str], timeout_s: float = 2.0, quiet_s: float = 0.5) -> dict[str, float]:
         """The named parameters as the autopilot reports them now. ArduPilot does not answer for
-        a name it does not know (an older or newer firmware): once some answers came and none
-        for `quiet_s`, the rest are taken as unknown and missing from the result."""
+        a name it does not know (an older or newer firmware): once a round of requests brings
+        no new answer for `quiet_s`, the rest are taken as unknown and missing from the result."""
         asked = time.monotonic()
         deadline = asked + timeout_s
         wanted = list(names)
         last_answer: float | None = None
         while wanted and time.monotonic() < deadline:
+            before = len(wanted)
             for name in wanted:  # re-asked each round: a datagram can be lost
 
                 def ask(mav: Any, n: str = name) -> None:
@@ -401,8 +433,9 @@ class MavlinkLink:
                     round_end = min(deadline, last_answer + quiet_s)
                 wanted = still
                 time.sleep(0.01)
-            if last_answer is not None:
-                break  # it answers: what it did not answer it does not have
+            if last_answer is not None and len(wanted) == before:
+                break  # it answers, but not these: it does not have them
+            # (ArduPilot queues at most 20 requests at a time: ask again for those it dropped)
         state = self.state()
         return {n: state.params[n] for n in names if state.param_at.get(n, -1.0) >= asked}
 
@@ -413,13 +446,18 @@ class MavlinkLink:
             lambda s: s.armed == armed, timeout_s, f"the autopilot refused to {what} (pre-arm checks?)"
         )
 
-    def _wait(self, done: Callable[[VehicleState], bool], timeout_s: float, error: str) -> None:
+    def wait_for(self, done: Callable[[VehicleState], bool], timeout_s: float) -> bool:
+        """Poll the state until `done(state)` or `timeout_s` passes; whether it came true."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if done(self.state()):
-                return
+                return True
             time.sleep(0.02)
-        raise TimeoutError(f"{error} within {timeout_s:.1f} s")
+        return done(self.state())
+
+    def _wait(self, done: Callable[[VehicleState], bool], timeout_s: float, error: str) -> None:
+        if not self.wait_for(done, timeout_s):
+            raise TimeoutError(f"{error} within {timeout_s:.1f} s")
 
     # ---------------------------------------------------------------- I/O thread
     def _raise_priority(self) -> None:
@@ -463,7 +501,7 @@ class MavlinkLink:
                     deadline = next_control  # none, or one the last tick has dealt with already
                 due = min(next_control, deadline)
                 self._sleep_until(min(due, next_heartbeat))
-                now = time.monotonic()
+                now = self.loop_at = time.monotonic()
                 if now >= next_heartbeat:
                     self._safe_send(
                         lambda mav: mav.heartbeat_send(
@@ -497,14 +535,38 @@ class MavlinkLink:
         """Block until the deadline, a wake-up or incoming bytes, then read what came in."""
         conn = self._conn
         watch = [self._wake_r]
-        if time.monotonic() >= self._rx_backoff_until:
+        if time.monotonic() >= self._rx_backoff_until and not self._eof:
             watch.append(conn.fd)
         timeout = max(0.0, deadline - time.monotonic())
         ready, _, _ = select.select(watch, [], [], timeout)
         if self._wake_r in ready:
             with contextlib.suppress(BlockingIOError):
                 os.read(self._wake_r, 4096)
-        self._drain(conn, deadline)
+        if conn.fd in ready and self._at_eof(conn):
+            return
+        if not self._eof:
+            self._drain(conn, deadline)
+
+    def _at_eof(self, conn: Any) -> bool:
+        """A TCP socket that is readable with nothing to read was closed by the autopilot:
+        pymavlink would return no data forever and the thread would spin on it. Dead at once."""
+        sock = getattr(conn, "port", None)
+        if not isinstance(sock, socket.socket) or sock.type != socket.SOCK_STREAM:
+            return False
+        try:
+            if sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT) != b"":
+                return False
+        except BlockingIOError:
+            return False
+        except OSError as e:  # a reset connection
+            self._rx_error(e)
+            return False
+        self._eof = True
+        if self.dead is None:
+            self.dead = f"the autopilot closed the TCP connection {self.url}"
+            logger.error("MAVLink link %s is dead: the other end closed it", self.url)
+        self.wake()  # the owner's tick runs now and makes the truck safe
+        return True
 
     def _drain(self, conn: Any, deadline: float) -> None:
         for _ in range(MAX_MESSAGES_PER_WAKE):
@@ -540,6 +602,8 @@ class MavlinkLink:
             logger.error("MAVLink port %s is dead: %s", self.url, e)
 
     def _safe_send(self, fn: Callable[[Any], None]) -> None:
+        if self._eof:
+            return  # nothing reaches an autopilot that closed the connection
         try:
             fn(self._conn.mav)
         except OSError as e:  # e.g. nobody listening yet on a udpout port

@@ -1,13 +1,19 @@
 """`lerobot-cil truck-check`: the preflight check before a first drive (and after any change).
 
     lerobot-cil truck-check --robot.type=traxxas [--robot.* as for lerobot-record] [--duration_s=20]
+        [--transmitter_off_check=true]
 
-Connects with the robot's own flags, reads the autopilot's parameters and telemetry, checks that
-overrides are applied (read back, 1 µs from what the transmitter sends, so nothing moves), then
+Connects with the robot's own flags and reads the autopilot's parameters and telemetry. With the
+truck disarmed or in HOLD (else the row is NOT RUN) it checks that overrides are applied: it
+overrides ch1 (steering) 1 µs from the steering stick and ch3 (throttle) 1 µs from neutral, both
+inside ArduPilot's dead zones, for up to 2 s, reads them back in RC_CHANNELS and releases them;
+it gives up at once if a stick moves or the truck is armed out of HOLD meanwhile. Then it
 watches the transmitter for `duration_s` while the driver moves both sticks and flips every
-switch through every position, and reads the cameras. It prints one row per check, PASS or
-FAIL, with the fix; the exit status is 1 when any check fails. It never changes a parameter or
-the mode, and releases its overrides before it ends.
+switch through every position, and reads the cameras. With `--transmitter_off_check=true` it
+then asks the driver to switch the transmitter off and checks that the loss shows where the
+companion looks for it while it drives. It prints one row per check, PASS, FAIL, NOT RUN or NOTE,
+with the fix; the exit status is 1 when any check fails or was not run. It never changes a
+parameter or the mode.
 """
 
 import logging
@@ -29,7 +35,14 @@ from lerobot_cil.truck.telemetry import (
     VehicleState,
     mode_switch_position,
 )
-from lerobot_cil.truck.traxxas import ENGAGE_SWITCH_UP_US, gcs_sysid
+from lerobot_cil.truck.traxxas import (
+    ENGAGE_SWITCH_UP_US,
+    RC_OPTIONS_REFUSED,
+    calibration_mismatches,
+    calibration_params,
+    gcs_sysid,
+    mode_problem,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -41,11 +54,14 @@ STICK_TRAVEL_US = 400  # a stick moved "to its ends" covers at least this much
 MIX_TOLERANCE_US = 20  # a stick and its mixed copy agree within this
 MIN_WHEEL_HZ = 5.0
 CAMERA_RATE_FRACTION = 0.8
+PROBE_S = 2.0  # the override probe holds ch1/ch3 at most this long (half to apply, half to release)
+STICK_MOVED_US = 100  # a stick copy this far from where it was: the driver is moving it
 PARAMS = (
     "MAV_GCS_SYSID",
     "MAV_GCS_SYSID_HI",
     "SYSID_MYGCS",
     "RC_OVERRIDE_TIME",
+    "RC_OPTIONS",
     "FS_ACTION",
     "FS_TIMEOUT",
     "FS_GCS_ENABLE",
@@ -77,12 +93,28 @@ class Check:
     ok: bool
     detail: str
     fix: str = ""
+    ran: bool = True  # False: not run (it could not be run safely); counts as not passed
+    advisory: bool = False  # a failing advisory row is a NOTE: not a failed check
+
+    @property
+    def result(self) -> str:
+        if not self.ran:
+            return "NOT RUN"
+        if self.ok:
+            return "PASS"
+        return "NOTE" if self.advisory else "FAIL"
+
+    @property
+    def failed(self) -> bool:
+        return not self.ran or (not self.ok and not self.advisory)
 
 
 @dataclass
 class TruckCheckConfig:
     robot: RobotConfig = field(default_factory=lambda: TraxxasRobotConfig())
     duration_s: float = 20.0  # how long to watch the transmitter's sticks and switches
+    transmitter_off_check: bool = False  # ask the driver to switch the transmitter off, check it shows
+    transmitter_off_s: float = 20.0  # how long to wait for that
 
 
 @dataclass
@@ -178,8 +210,43 @@ def _autopilot_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict
             else "set RC_OVERRIDE_TIME 0.5 (a hung companion gives the transmitter back after 0.5 s)",
         )
     )
+    options = int(params.get("RC_OPTIONS", 0))
+    refused = [f"bit {b}: {m}" for b, m in RC_OPTIONS_REFUSED.items() if options & (1 << b)]
+    checks.append(
+        Check(
+            "RC options",
+            not refused,
+            f"RC_OPTIONS {options}" + (f" ({'; '.join(refused)})" if refused else ""),
+            f"set RC_OPTIONS {options & ~3} (connect() refuses these bits)" if refused else "",
+        )
+    )
+    problems = calibration_mismatches(cfg, params)
+    ch = cfg.channels
+    checks.append(
+        Check(
+            "radio calibration",
+            not problems,
+            f"RC{ch.steering}_* and RC{ch.throttle}_* agree with --robot.steering_pwm / throttle_pwm"
+            if not problems
+            else "; ".join(p.split(": ", 1)[0] for p in problems),
+            "; ".join(p.split(": ", 1)[-1] for p in problems),
+        )
+    )
     checks.append(_failsafe_check(params))
     return checks
+
+
+def _mode_now_check(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str, float]) -> Check:
+    """What connect() would say about the mode switch and the mode now (a note, not a failure:
+    the driver may end the check with the switch at HOLD)."""
+    problem = mode_problem(cfg, params, state)
+    return Check(
+        "mode for connect()",
+        problem is None,
+        f"mode {state.mode_name}: connect() accepts it" if problem is None else "connect() will refuse now",
+        problem or "",
+        advisory=True,
+    )
 
 
 def _failsafe_check(params: dict[str, float]) -> Check:
@@ -200,26 +267,65 @@ def _failsafe_check(params: dict[str, float]) -> Check:
     return Check("failsafe actions", not problems, detail, "; ".join(problems))
 
 
+def _could_move(state: VehicleState) -> bool:
+    """Armed and not in HOLD: an override could move the truck."""
+    return state.armed and state.custom_mode != ROVER_MODES["HOLD"]
+
+
 def _override_readback(link: MavlinkLink, cfg: TraxxasRobotConfig) -> Check:
-    """Override steering and throttle 1 µs from what the transmitter sends now (inside every
-    dead zone: nothing moves), see RC_CHANNELS report it, then release and see it go back."""
-    ch = cfg.channels
-    rc = link.state().rc_channels
-    base = {c: rc[c - 1] for c in (ch.steering, ch.throttle)}
-    if not all(is_valid_pulse(p) for p in base.values()):
+    """Override steering 1 µs from the steering stick and throttle 1 µs from neutral (inside
+    ArduPilot's dead zones), for at most PROBE_S, see RC_CHANNELS report them, then release and
+    see the transmitter again. Only where nothing can move (disarmed, or in HOLD), and given up
+    at once if that changes or a stick moves."""
+    name = "overrides applied"
+    state = link.state()
+    if _could_move(state):
         return Check(
-            "overrides applied",
+            name,
             False,
-            f"no valid pulse to start from on channels {base}",
-            "switch the transmitter on",
+            f"not run: the autopilot is armed in {state.mode_name}, where overriding could move the truck",
+            "disarm (or flip the mode switch to HOLD) and run truck-check again",
+            ran=False,
         )
-    probe = {c: p + 1 if p < 2000 else p - 1 for c, p in base.items()}
-    link.set_control(lambda now: probe, dict(base), 0.0)
-    applied = _wait(link, lambda s: all(s.rc_channels[c - 1] == p for c, p in probe.items()), 1.0)
-    link.set_control(lambda now: dict.fromkeys(probe))
-    released = _wait(link, lambda s: all(s.rc_channels[c - 1] != p for c, p in probe.items()), 1.0)
+    ch = cfg.channels
+    rc = state.rc_channels
+    sticks = {c: rc[c - 1] for c in (ch.stick_steering, ch.stick_throttle)}
+    if not all(is_valid_pulse(rc[c - 1]) for c in (ch.steering, *sticks)):
+        return Check(
+            name, False, "no valid pulses from the transmitter to start from", "switch the transmitter on"
+        )
+    steer, neutral = rc[ch.steering - 1], cfg.throttle_pwm.centre
+    probe = {
+        ch.steering: steer + 1 if steer < 2000 else steer - 1,
+        ch.throttle: neutral + 1 if rc[ch.throttle - 1] != neutral + 1 else neutral - 1,
+    }
+    stopped: list[str] = []
+
+    def control(now: float) -> dict[int, int | None]:
+        s = link.state()
+        if not stopped and _could_move(s):
+            stopped.append(f"the autopilot was armed in {s.mode_name}")
+        if not stopped and any(abs(s.rc_channels[c - 1] - p) > STICK_MOVED_US for c, p in sticks.items()):
+            stopped.append("a stick moved")
+        return dict.fromkeys(probe) if stopped else probe
+
+    link.set_control(control, {ch.steering: steer, ch.throttle: neutral}, 0.0)
+    applied = _wait(
+        link, lambda s: stopped or all(s.rc_channels[c - 1] == p for c, p in probe.items()), PROBE_S / 2
+    )
+    stopped.append("done")  # release from the next tick on
+    released = _wait(link, lambda s: all(s.rc_channels[c - 1] != p for c, p in probe.items()), PROBE_S / 2)
     time.sleep(0.1)
     link.set_control(None)
+    if stopped[0] != "done":
+        return Check(
+            name,
+            False,
+            f"not run to the end: {stopped[0]} during the probe; released",
+            "hands off the sticks, disarmed (or in HOLD), and run truck-check again",
+            ran=False,
+        )
+    applied = bool(applied)
     detail = f"sent {probe}; RC_CHANNELS {'showed them' if applied else 'never showed them'}"
     detail += ", then the transmitter again" if released else ", and not the release"
     fix = (
@@ -227,7 +333,7 @@ def _override_readback(link: MavlinkLink, cfg: TraxxasRobotConfig) -> Check:
         if applied and released
         else "check the GCS sysid, RC_OVERRIDE_TIME > 0 and RC_OPTIONS bit 1 (ignore overrides)"
     )
-    return Check("overrides applied", applied and released, detail, fix)
+    return Check(name, applied and released, detail, fix)
 
 
 def _wait(link: MavlinkLink, done, timeout_s: float) -> bool:
@@ -461,7 +567,40 @@ def _camera_check(cfg: TraxxasRobotConfig) -> Check:
     )
 
 
-def run_checks(cfg: TraxxasRobotConfig, duration_s: float) -> list[Check]:
+def _transmitter_off_check(link: MavlinkLink, cfg: TraxxasRobotConfig, params: dict, wait_s: float) -> Check:
+    """The driver switches the transmitter off: while the companion overrides, ArduPilot sees
+    no loss itself, so it must show as the receiver's failsafe values on the stick copies (or
+    RSSI 0, or no pulses): what the robot's transmitter-loss check looks for."""
+    ch = cfg.channels
+    threshold = params.get("FS_THR_VALUE", 910)
+    print(f"\nSwitch the transmitter OFF now (waiting up to {wait_s:g} s)...", flush=True)
+    lost = _wait(
+        link,
+        lambda s: (
+            s.rc_rssi == 0
+            or s.rc_channels[ch.stick_throttle - 1] < threshold
+            or not all(is_valid_pulse(s.rc_channels[c - 1]) for c in ch.read().values())
+        ),
+        wait_s,
+    )
+    state = link.state()
+    print("Switch the transmitter back on.", flush=True)
+    detail = (
+        f"RC_CHANNELS ch{ch.stick_throttle} {state.rc_channels[ch.stick_throttle - 1]} µs, RSSI {state.rc_rssi}"
+        + (": the companion sees the loss" if lost else f" for {wait_s:g} s: the loss does not show")
+    )
+    fix = (
+        f"do not drive: set the receiver's failsafe to preset values with ch{ch.throttle} and "
+        f"ch{ch.stick_throttle} at 900 µs (below FS_THR_VALUE {threshold:g}), not 'hold' or 'no "
+        f"pulses'; with an SBUS / FPort / CRSF receiver also set RC_OPTIONS bit 2 (+4), or ArduPilot "
+        f"drops its failsafe frames and reports the last sticks (hardware/README.md, 'Transmitter')"
+    )
+    return Check("transmitter off shows", lost, detail, "" if lost else fix)
+
+
+def run_checks(
+    cfg: TraxxasRobotConfig, duration_s: float, transmitter_off_s: float | None = None
+) -> list[Check]:
     try:
         check_url(cfg.mavlink_url)
         link = MavlinkLink(cfg.mavlink_url, baud=cfg.baud, **cfg.link_settings())
@@ -472,7 +611,7 @@ def run_checks(cfg: TraxxasRobotConfig, duration_s: float) -> list[Check]:
         ]
     try:
         link.request_message("AUTOPILOT_VERSION")
-        params = link.read_params(list(PARAMS), timeout_s=5.0)
+        params = link.read_params([*PARAMS, *calibration_params(cfg)], timeout_s=5.0)
         time.sleep(1.0)  # streams at their requested rates
         checks = _autopilot_checks(cfg, link.state(), params)
         print("Hands off the sticks: checking that overrides are applied...", flush=True)
@@ -481,6 +620,9 @@ def run_checks(cfg: TraxxasRobotConfig, duration_s: float) -> list[Check]:
         checks += _transmitter_checks(cfg, params, seen)
         checks += _link_checks(cfg, link.state(), params)
         checks.append(_priority_check(cfg, link))
+        checks.append(_mode_now_check(cfg, link.state(), params))
+        if transmitter_off_s is not None:
+            checks.append(_transmitter_off_check(link, cfg, params, transmitter_off_s))
     finally:
         link.close(lambda mav: link.send_override(mav, dict.fromkeys(cfg.channels.overridden())))
     checks.append(_camera_check(cfg))
@@ -489,14 +631,16 @@ def run_checks(cfg: TraxxasRobotConfig, duration_s: float) -> list[Check]:
 
 def format_table(checks: list[Check]) -> str:
     width = max(len(c.name) for c in checks)
-    lines = [f"{'check':<{width}}  result  detail / fix", f"{'-' * width}  ------  {'-' * 40}"]
+    lines = [f"{'check':<{width}}  result   detail / fix", f"{'-' * width}  -------  {'-' * 40}"]
     for c in checks:
-        lines.append(f"{c.name:<{width}}  {'PASS' if c.ok else 'FAIL':<6}  {c.detail}")
+        lines.append(f"{c.name:<{width}}  {c.result:<7}  {c.detail}")
         if not c.ok and c.fix:
-            lines.append(f"{'':<{width}}          fix: {c.fix}")
-    failed = sum(not c.ok for c in checks)
+            lines.append(f"{'':<{width}}           fix: {c.fix}")
+    failed = sum(c.failed for c in checks)
+    notes = sum(c.result == "NOTE" for c in checks)
     lines.append(
-        f"\n{len(checks) - failed} passed, {failed} failed"
+        f"\n{sum(c.ok for c in checks)} passed, {failed} failed or not run"
+        + (f", {notes} note(s)" if notes else "")
         + ("" if failed else ": ready for the first-drive checklist")
     )
     return "\n".join(lines)
@@ -518,9 +662,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"truck-check checks a traxxas robot, got --robot.type={cfg.robot.type}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
-    checks = run_checks(cfg.robot, cfg.duration_s)
+    checks = run_checks(
+        cfg.robot, cfg.duration_s, cfg.transmitter_off_s if cfg.transmitter_off_check else None
+    )
     print(format_table(checks))
-    return 1 if any(not c.ok for c in checks) else 0
+    return 1 if any(c.failed for c in checks) else 0
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ switch up). When any of that fails, the truck gets neutral (straight, no throttl
 transmitter's sticks. Nothing is overridden before the first action arrives.
 
 Three kinds of stop:
-- faults (camera, autopilot or link lost, overrides ignored, I/O thread failed) latch until
+- faults (camera, autopilot or link lost, overrides ignored, I/O thread failed or stalled) latch until
   disconnect, and the robot raises an error that says why on the next call;
 - driver-level stops (takeover, transmitter lost, the mode switch leaving the driving mode)
   latch until the driver re-engages on purpose (`Engagement`);
@@ -26,6 +26,7 @@ NON_FINITE = "non-finite action"
 VEHICLE_LOST = "autopilot heartbeat lost"
 LINK_DEAD = "MAVLink link dead"
 IO_FAILURE = "MAVLink I/O thread failed"
+IO_STALLED = "MAVLink I/O thread stalled"
 CAMERA_LOST = "camera stopped delivering"
 OVERRIDES_IGNORED = "overrides ignored by the autopilot"
 TAKEOVER = "driver takeover"
@@ -210,14 +211,14 @@ class Engagement:
                     self.takeovers += 1
                     stop = f"{TAKEOVER} #{self.takeovers}"
                     self.latched = stop
-                logger.warning("%s: policy disengaged, %s", stop, self.how_to_reengage())
+                logger.warning("%s: the companion stops driving, %s", stop, self.how_to_reengage())
             self.reason = self.latched or stop
             return self.reason
         if self.latched is not None and not self._reengaged(now, switch_up, calm):
             self.reason = self.latched
             return self.reason
         if self.latched is not None:
-            logger.warning("%s over: policy re-engaged by the driver", self.latched)
+            logger.warning("%s over: the driver hands back, the companion drives again", self.latched)
             self.latched = None
         self.reason = ENGAGE_SWITCH_OFF if self.has_switch and switch_up is not True else None
         return self.reason

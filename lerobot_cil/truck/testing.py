@@ -39,11 +39,14 @@ def drive_until(robot, condition: Callable[[], bool], action: dict, timeout_s: f
     return condition()
 
 
-def exercise_transmitter(t: float, period_s: float = 3.0) -> dict[int, int]:
+def exercise_transmitter(t: float, period_s: float = 3.0, hands_off_s: float = 0.0) -> dict[int, int]:
     """A driver going through everything truck-check asks for, every `period_s`: both sticks
     (and their mixed copies) end to end, the command and mode switches through three positions,
     the follow and engage switches through two, each position held longer than ArduPilot's
-    0.2 s switch debounce."""
+    0.2 s switch debounce. For the first `hands_off_s`, while truck-check probes the overrides,
+    hands off: sticks centred, switches low (the mode switch at HOLD in rover.param)."""
+    if t < hands_off_s:
+        return {1: 1500, 2: 1500, 3: 1500, 4: 1500, 5: 1000, 6: 1000, 7: 1000, 8: 1000}
     phase = (t % period_s) / period_s
     stick = 1000 if phase < 0.5 else 2000
     three = 1000 if phase < 1 / 3 else 1500 if phase < 2 / 3 else 2000

@@ -37,11 +37,13 @@ TELEMETRY_MAX_AGE_S = 1.0  # older speed readings are not used
 ENGAGE_SWITCH_UP_US = 1700  # a 2-position switch reads ~1000/2000 µs; anything in between is not "up"
 MOVING_THROTTLE = 0.1  # |throttle input| beyond this (past any ESC deadband) moves the truck...
 MOVING_FOR_S = 2.0  # ...so a speed that stays 0 for this long is a broken speed source
+MOVING_GROUNDSPEED = 0.5  # m/s of GPS groundspeed: moving for sure (GPS noise stays below)
 PARAMS_READ = (
     "MAV_GCS_SYSID",  # ArduPilot 4.7+
     "MAV_GCS_SYSID_HI",
     "SYSID_MYGCS",  # before 4.7
     "RC_OVERRIDE_TIME",
+    "RC_OPTIONS",
     "FS_THR_ENABLE",
     "FS_THR_VALUE",
     "FS_GCS_ENABLE",
@@ -50,6 +52,19 @@ PARAMS_READ = (
     "MODE_CH",
     *(f"MODE{i}" for i in range(1, 7)),
 )
+# RC_OPTIONS bits (RC_Channel.h, RC_Channels::Option) that leave the driver or the companion
+# without control: refused at connect.
+RC_OPTIONS_REFUSED = {
+    0: "Ignore RC Receiver (the transmitter could neither take over nor stop the truck)",
+    1: "Ignore MAVLink Overrides (every command from the companion would be dropped)",
+}
+RC_OPTIONS_IGNORE_RECEIVER_FAILSAFE = 2  # bit 2: frames flagged failsafe are used (hardware/README.md)
+# ArduPilot's radio calibration of an RC input channel (RCn_*), read for the overridden ones.
+CALIBRATION_PARAMS = ("MIN", "TRIM", "MAX", "DZ", "REVERSED")
+RANGE_TOLERANCE_US = 20  # robot low/high vs RCn_MIN/MAX: beyond this the scaling differs visibly
+MODE_SWITCH_DEBOUNCE_S = 0.1  # a 3-position switch passes other positions on its way
+STALL_PERIODS = 10  # no I/O-thread wake-up for this many control periods (at least STALL_MIN_S)...
+STALL_MIN_S = 0.3  # ...is a stuck thread; under load it still wakes every period or two
 
 __all__ = ["CameraFault", "LinkFault", "OverridesIgnored", "TraxxasRobot", "TruckFault", "TruckSetupError"]
 
@@ -79,9 +94,102 @@ def mode_switch_selects(params: dict[str, float], state: VehicleState) -> str | 
     return None if mode is None else ROVER_MODE_NAMES.get(int(mode), str(int(mode)))
 
 
+def calibration_mismatches(cfg: TraxxasRobotConfig, params: dict[str, float]) -> list[str]:
+    """Where --robot.steering_pwm / throttle_pwm disagree with ArduPilot's radio calibration of
+    the channels they override, each with its fix. ArduPilot measures an input from RCn_TRIM:
+    within RCn_DZ of it is zero, beyond it scales to RCn_MIN / RCn_MAX (RC_Channel::
+    pwm_to_angle_dz_trim), so the robot's "neutral" is neutral only inside that band."""
+    problems = []
+    for name, channel, pwm in (
+        ("steering", cfg.channels.steering, cfg.steering_pwm),
+        ("throttle", cfg.channels.throttle, cfg.throttle_pwm),
+    ):
+        p = f"RC{channel}_"
+        missing = [p + k for k in CALIBRATION_PARAMS if p + k not in params]
+        if missing:
+            problems.append(f"the autopilot did not report {', '.join(missing)}: is this ArduPilot Rover?")
+            continue
+        trim, dz = int(params[p + "TRIM"]), int(params[p + "DZ"])
+        if not trim - dz <= pwm.centre <= trim + dz:
+            moves = "steer" if name == "steering" else "drive"
+            problems.append(
+                f"--robot.{name}_pwm.centre={pwm.centre} is outside ArduPilot's neutral {trim - dz}..{trim + dz} "
+                f"({p}TRIM {trim} ± {p}DZ {dz}): the safe state's neutral would {moves} the truck. Redo "
+                f"ArduPilot's radio calibration with the stick at rest, or set --robot.{name}_pwm.centre={trim}"
+            )
+        for end, param in (("low", "MIN"), ("high", "MAX")):
+            ours, theirs = getattr(pwm, end), int(params[p + param])
+            if abs(ours - theirs) > RANGE_TOLERANCE_US:
+                problems.append(
+                    f"--robot.{name}_pwm.{end}={ours} but {p}{param} is {theirs}: ArduPilot would scale "
+                    f"the companion's {name} differently from what it asks (throttle_limit would not hold). "
+                    f"Set --robot.{name}_pwm.{end}={theirs}, or redo ArduPilot's radio calibration"
+                )
+        if bool(params[p + "REVERSED"]) != pwm.reversed:
+            problems.append(
+                f"{p}REVERSED is {int(params[p + 'REVERSED'])} but --robot.{name}_pwm.reversed="
+                f"{str(pwm.reversed).lower()}: the companion's {name} would act the wrong way round. Set "
+                f"--robot.{name}_pwm.reversed={str(bool(params[p + 'REVERSED'])).lower()}"
+            )
+    return problems
+
+
+def drives_in(cfg: TraxxasRobotConfig, mode: str | None) -> bool:
+    """Whether the companion drives in this Rover mode (--robot.mode; None: any but HOLD)."""
+    if cfg.mode is None:
+        return mode is not None and mode != "HOLD"
+    return mode == cfg.mode.upper()
+
+
+def mode_problem(cfg: TraxxasRobotConfig, params: dict[str, float], state: VehicleState) -> str | None:
+    """Why connect() refuses the mode switch or the mode now, or None. The companion drives only
+    with the mode switch at a driving position and the autopilot in that mode: ArduPilot acts on
+    the switch only when it moves, so a switch that sits at HOLD while a ground station set
+    MANUAL could not stop the truck until moved away and back."""
+    wanted = cfg.mode.upper() if cfg.mode is not None else "MANUAL"
+    channel = int(params.get("MODE_CH", 0))
+    if not 1 <= channel <= 16:
+        return (
+            f"MODE_CH is {channel}: the autopilot has no mode switch, so the driver could not stop "
+            f"the truck with one. Set MODE_CH 8 and MODE1 4 (HOLD) (hardware/ardupilot/rover.param)"
+        )
+    pulse = state.rc_channels[channel - 1]
+    switch = mode_switch_selects(params, state)
+    if switch is None:
+        return (
+            f"the mode switch (channel {channel}, MODE_CH) reads {pulse} µs"
+            + ("" if state.rc_at is not None else " (no RC_CHANNELS from the autopilot)")
+            + f": switch the transmitter on and set the mode switch to {wanted}, then connect again"
+        )
+    position = mode_switch_position(pulse)
+    assert position is not None  # a valid pulse selects a position
+    if not drives_in(cfg, switch):
+        return (
+            f"the mode switch (channel {channel}) reads {pulse} µs: position {position + 1}, which "
+            f"selects MODE{position + 1} = {switch}, not {wanted}. While it sits there it cannot stop "
+            f"the truck (ArduPilot acts on the switch only when it moves): flip it to {wanted}, then "
+            f"connect again"
+        )
+    if not drives_in(cfg, state.mode_name):
+        return (
+            f"the autopilot is in {state.mode_name}, not {wanted}, with the mode switch at {switch} "
+            f"already: flip the mode switch away and back to {wanted} (ArduPilot acts on the switch "
+            f"only when it moves), then connect again. The companion never changes the mode"
+        )
+    return None
+
+
+def calibration_params(cfg: TraxxasRobotConfig) -> list[str]:
+    """The RCn_* radio calibration parameters of the two channels the robot overrides."""
+    return [f"RC{c}_{k}" for c in cfg.channels.overridden() for k in CALIBRATION_PARAMS]
+
+
 class TraxxasRobot(Robot):
     config_class = TraxxasRobotConfig
     name = "traxxas"
+
+    def __str__(self) -> str:
+        return f"{self.__class__.__name__} {self.id}" if self.id else self.__class__.__name__  # no "None ..."
 
     def __init__(self, config: TraxxasRobotConfig):
         super().__init__(config)
@@ -101,6 +209,7 @@ class TraxxasRobot(Robot):
         self._speed_source: str | None = None
         self._warned: set[str] = set()
         self._moving_since: float | None = None
+        self._encoder_still = False  # `auto` found the encoder not counting while the GPS moves
 
     def _reset_safety(self) -> None:
         cfg = self.config
@@ -108,6 +217,7 @@ class TraxxasRobot(Robot):
         self._takeover = safety.TakeoverDetector(cfg.takeover_threshold, cfg.takeover_hold_s)
         self._engagement = safety.Engagement(cfg.channels.engage_switch is not None, cfg.reengage_after_s)
         self._readback = safety.OverrideReadback(cfg.override_check_s)
+        self._switch_away = safety.Held(MODE_SWITCH_DEBOUNCE_S)
         self._rc_seen = False
 
     # ---------------------------------------------------------------- features
@@ -176,6 +286,14 @@ class TraxxasRobot(Robot):
         try:
             # The teleoperator may have opened the shared link first, with its own rates.
             link.control_period = 1.0 / cfg.control_rate_hz
+            if link.io_priority != cfg.io_priority:
+                logger.warning(
+                    "--robot.io_priority=%s does not apply: the teleoperator opened the shared MAVLink "
+                    "link first, and its I/O thread runs at %s (%s)",
+                    cfg.io_priority,
+                    link.io_priority,
+                    link.priority_applied,
+                )
             if link.telemetry_rate_hz != cfg.telemetry_rate_hz:
                 link.telemetry_rate_hz = cfg.telemetry_rate_hz
                 link.request_telemetry()
@@ -200,6 +318,7 @@ class TraxxasRobot(Robot):
         with self._lock:
             self._reset_safety()
         self._speed_source = None
+        self._encoder_still = False
         self._warned.clear()
         self._link = link
         link.set_control(self._control_tick, self._neutral, cfg.safe_neutral_s, self._next_deadline)
@@ -208,7 +327,22 @@ class TraxxasRobot(Robot):
     def _check_autopilot(self, link: MavlinkLink) -> dict[str, float]:
         """Refuse an autopilot that would ignore us or that the driver could not stop."""
         cfg = self.config
-        params = link.read_params(list(PARAMS_READ), timeout_s=min(3.0, cfg.connect_timeout_s))
+        names = [*PARAMS_READ, *calibration_params(cfg)]
+        params = link.read_params(names, timeout_s=min(3.0, cfg.connect_timeout_s))
+        self._check_gcs_sysid(params)
+        self._check_override_settings(params)
+        problems = calibration_mismatches(cfg, params)
+        if problems:
+            raise TruckSetupError(
+                "ArduPilot's radio calibration and the robot's PWM settings disagree: "
+                + "; ".join(problems)
+                + " (hardware/README.md, 'Calibration')"
+            )
+        self._check_mode_switch(link, params)
+        return params
+
+    def _check_gcs_sysid(self, params: dict[str, float]) -> None:
+        cfg = self.config
         gcs = gcs_sysid(params)
         if gcs is None:
             raise TruckSetupError(
@@ -225,50 +359,67 @@ class TraxxasRobot(Robot):
                 f"{cfg.system_id} on the autopilot (ArduPilot 4.7+: MAV_GCS_SYSID; older: "
                 f"SYSID_MYGCS), or pass --robot.system_id={low}"
             )
+
+    @staticmethod
+    def _check_override_settings(params: dict[str, float]) -> None:
+        """Refused: settings under which overrides cannot work or never let go, or the transmitter
+        is ignored. Warned: settings that only make the stop after a companion crash slower."""
         override_time = params.get("RC_OVERRIDE_TIME")
-        if override_time == 0:
+        if override_time is not None and override_time <= 0:
+            what = "ignores all RC overrides" if override_time == 0 else "never lets an override expire"
             raise TruckSetupError(
-                "RC_OVERRIDE_TIME is 0 on the autopilot: it ignores all RC overrides. Set "
-                "RC_OVERRIDE_TIME 0.5 (hardware/ardupilot/rover.param)"
+                f"RC_OVERRIDE_TIME is {override_time:g} on the autopilot: it {what}"
+                + ("" if override_time == 0 else ", so a hung companion's last command would stay in force")
+                + ". Set RC_OVERRIDE_TIME 0.5 (hardware/ardupilot/rover.param)"
             )
-        if override_time is not None and not 0 < override_time <= 1.0:
+        if override_time is not None and override_time > 1.0:
             logger.warning(
-                "RC_OVERRIDE_TIME is %g: if this computer hangs, its last command stays in force %s; "
+                "RC_OVERRIDE_TIME is %g: if this computer hangs, its last command stays in force for %g s; "
                 "hardware/ardupilot/rover.param sets 0.5 (check with `lerobot-cil truck-check`)",
                 override_time,
-                "forever" if override_time < 0 else f"for {override_time:g} s",
+                override_time,
             )
-        state = link.state()
-        wanted = cfg.mode.upper() if cfg.mode is not None else "MANUAL"
-        if state.custom_mode == ROVER_MODES["HOLD"] or (
-            cfg.mode is not None and state.custom_mode != ROVER_MODES[wanted]
-        ):
-            switch = mode_switch_selects(params, state)
-            if switch is None or switch == wanted:
-                flip = f"flip the mode switch away and back to {wanted}"
-                if switch is not None:
-                    flip += f" (it is at {switch} already: ArduPilot acts on the switch only when it moves)"
-            else:
-                flip = f"flip the mode switch (now at {switch}) to {wanted}"
-            raise TruckSetupError(
-                f"the autopilot is in {state.mode_name}, not {wanted}: {flip}, then connect again. The "
-                f"companion never changes the mode: ArduPilot acts on the mode switch only when it "
-                f"moves, so a mode set over MAVLink would leave a switch at HOLD unable to stop the truck"
+        options = int(params.get("RC_OPTIONS", 0))
+        for bit, meaning in RC_OPTIONS_REFUSED.items():
+            if options & (1 << bit):
+                raise TruckSetupError(
+                    f"RC_OPTIONS is {options}, with bit {bit} set: {meaning}. Clear it: RC_OPTIONS "
+                    f"{options & ~(1 << bit)} (hardware/ardupilot/rover.param)"
+                )
+        if not params.get("FS_GCS_ENABLE", 1):
+            logger.warning(
+                "FS_GCS_ENABLE is 0: if this computer dies while the driver is not holding the sticks, "
+                "the truck coasts on the transmitter's sticks instead of stopping in HOLD; "
+                "hardware/ardupilot/rover.param sets 1"
             )
-        return params
+
+    def _check_mode_switch(self, link: MavlinkLink, params: dict[str, float]) -> None:
+        link.wait_for(lambda s: s.rc_at is not None, 1.0)
+        problem = mode_problem(self.config, params, link.state())
+        if problem is not None:
+            raise TruckSetupError(problem)
+
+    def _drives_in(self, mode: str | None) -> bool:
+        return drives_in(self.config, mode)
 
     def disconnect(self) -> None:
         link = self._link
         if link is None:
             raise DeviceNotConnectedError(f"{self} is not connected")
         self._link = None
-        link.set_control(None)
         neutral = dict(self._neutral)
         release = dict.fromkeys(self._neutral)
+        overriding = link.overriding
+        hold = self._neutral_left(time.monotonic()) if overriding else 0.0
+        if hold > 0:  # the same safe state as a fault: neutral for safe_neutral_s, then release
+            link.set_control(lambda now: dict(neutral), neutral, hold)
+            time.sleep(hold)
+        link.set_control(None)
 
         def make_safe(mav: Any) -> None:
-            # Neutral first, then release, each a few times: UDP can drop a datagram.
-            for _ in range(2):
+            # Neutral first (unless the driver has the truck already), then release, each a few
+            # times: UDP can drop a datagram.
+            for _ in range(2 if overriding else 0):
                 link.send_override(mav, neutral)
             for _ in range(3):
                 link.send_override(mav, release)
@@ -304,6 +455,14 @@ class TraxxasRobot(Robot):
                 "when the teleoperator disconnects" if link.teleop_readers else "now",
                 delay,
             )
+
+    def _neutral_left(self, now: float) -> float:
+        """How much longer neutral must be held before a release: all of safe_neutral_s while
+        driving, the rest of it in the safe state's neutral phase."""
+        with self._lock:
+            sup = self._supervisor
+            since = sup.safe_since if sup.safe_reason is not None and sup.safe_since is not None else now
+            return max(0.0, sup.safe_neutral_s - (now - since))
 
     # ---------------------------------------------------------------- the I/O thread's tick
     def _control_tick(self, now: float) -> dict[int, int | None] | None:
@@ -365,9 +524,13 @@ class TraxxasRobot(Robot):
         self._rc_seen = True
         rc = state.rc_channels
         switch_up = None if ch.engage_switch is None else rc[ch.engage_switch - 1] >= ENGAGE_SWITCH_UP_US
-        driving = ROVER_MODES[cfg.mode.upper()] if cfg.mode is not None else None
-        if state.custom_mode == ROVER_MODES["HOLD"] or (driving is not None and state.custom_mode != driving):
+        if not self._drives_in(state.mode_name):
             return f"{safety.NOT_DRIVING_MODE}: the autopilot is in {state.mode_name}", True, False, switch_up
+        # The switch moved to HOLD is ArduPilot's to act on; the switch sitting away from the
+        # driving mode while the mode is still MANUAL (set over MAVLink) is ours: it can't stop.
+        switch = mode_switch_selects(self._params, state)
+        if self._switch_away.update(not self._drives_in(switch), now):
+            return f"{safety.NOT_DRIVING_MODE}: the mode switch selects {switch}", True, False, switch_up
         sticks = (
             cfg.stick_steering_pwm.from_pwm(rc[ch.stick_steering - 1]),
             cfg.stick_throttle_pwm.from_pwm(rc[ch.stick_throttle - 1]),
@@ -388,7 +551,10 @@ class TraxxasRobot(Robot):
             return f"{safety.RECEIVER_FAILSAFE}: receiver RSSI 0"
         if not state.rc_receiver_healthy:
             return f"{safety.RECEIVER_FAILSAFE}: the autopilot reports its RC receiver unhealthy"
-        for name, channel in self.config.channels.read().items():
+        read = {**self.config.channels.read(), "mode switch (MODE_CH)": int(self._params.get("MODE_CH", 0))}
+        for name, channel in read.items():
+            if not 1 <= channel <= 16:
+                continue
             pulse = state.rc_channels[channel - 1]
             if not is_valid_pulse(pulse):
                 return (
@@ -405,7 +571,28 @@ class TraxxasRobot(Robot):
         return None
 
     # ---------------------------------------------------------------- errors
+    def _raise_if_stalled(self, link: MavlinkLink) -> None:
+        """The I/O thread runs every fault check in its own tick, so one that is blocked (not
+        failed) reports nothing itself: the calling thread notices and makes the truck safe."""
+        limit = max(STALL_PERIODS * link.control_period, STALL_MIN_S)
+        stalled = link.stalled_for()
+        if stalled <= limit or not link.is_open:
+            return
+        link.rescue_stalled()
+        detail = f"no wake-up for {stalled:.2f} s (limit {limit:.2f} s)"
+        if self._lock.acquire(timeout=0.1):  # the stuck thread may hold it
+            try:
+                self._supervisor.latch(safety.IO_STALLED, detail)
+            finally:
+                self._lock.release()
+        raise LinkFault(
+            f"{safety.IO_STALLED}: {detail}; neutral, then the release, were sent from another thread "
+            f"(best effort; RC_OVERRIDE_TIME releases them anyway). Disconnect and reconnect, and report "
+            f"it with the log"
+        )
+
     def _raise_if_faulted(self, link: MavlinkLink) -> None:
+        self._raise_if_stalled(link)
         if link.error is not None:
             with self._lock:
                 self._supervisor.latch(safety.IO_FAILURE, repr(link.error))
@@ -428,7 +615,7 @@ class TraxxasRobot(Robot):
                 f"that RC_OVERRIDE_TIME > 0 and that RC_OPTIONS does not ignore overrides "
                 f"(`lerobot-cil truck-check`)"
             )
-        if reason in (safety.LINK_DEAD, safety.VEHICLE_LOST, safety.IO_FAILURE):
+        if reason in (safety.LINK_DEAD, safety.VEHICLE_LOST, safety.IO_FAILURE, safety.IO_STALLED):
             raise LinkFault(
                 f"{reason}: {detail}; the truck was put in neutral and its overrides released. Check "
                 f"the autopilot's power and the cable to {self.config.mavlink_url}, then reconnect"
@@ -469,14 +656,14 @@ class TraxxasRobot(Robot):
     def _speed(self, state: VehicleState, now: float) -> float:
         source = self.config.speed_source
         if source == "auto":
-            source = "wheel_encoder" if state.wheel_count > 0 else "groundspeed"
+            source = "wheel_encoder" if state.wheel_count > 0 and not self._encoder_still else "groundspeed"
         if source != self._speed_source:
             if self._speed_source is not None:
                 logger.warning("speed.vel switches from %s to %s", self._speed_source, source)
             logger.info("speed.vel from %s", source)
             self._speed_source = source
         if source == "wheel_encoder":
-            if state.wheel_at is not None and now - state.wheel_at <= TELEMETRY_MAX_AGE_S:
+            if self._fresh(state.wheel_at, now):
                 return float(state.wheel_speed or 0.0)
             self._warn_once(
                 "wheel",
@@ -484,35 +671,55 @@ class TraxxasRobot(Robot):
                 "hardware/ardupilot/rover.param and the encoder's wiring)",
             )
             return 0.0
-        if state.speed_at is not None and now - state.speed_at <= TELEMETRY_MAX_AGE_S:
+        if self._fresh(state.speed_at, now):
             return float(state.groundspeed)
-        if state.gps_at is not None and now - state.gps_at <= TELEMETRY_MAX_AGE_S:
+        if self._fresh(state.gps_at, now):
             return float(state.gps_speed)
         self._warn_once("hud", "no VFR_HUD or GLOBAL_POSITION_INT from the autopilot: speed.vel reads 0")
         return 0.0
 
+    @staticmethod
+    def _fresh(at: float | None, now: float) -> bool:
+        return at is not None and now - at <= TELEMETRY_MAX_AGE_S
+
     def _check_speed_source(self, state: VehicleState, speed: float, now: float) -> None:
-        """A truck that has had throttle for 2 s is moving: a speed of 0 then is a broken source."""
+        """A truck that has had throttle for 2 s is moving: a speed of 0 then is a broken source.
+        Judged on fresh data only: stale RC_CHANNELS or speed say nothing about the truck now."""
         ch, cfg = self.config.channels, self.config
         throttle = cfg.throttle_pwm.from_pwm(state.rc_channels[ch.throttle - 1])
         driving = state.armed and state.custom_mode == ROVER_MODES["MANUAL"]
-        if not (driving and abs(throttle) > MOVING_THROTTLE and state.rc_at is not None):
+        source_at = (
+            state.wheel_at if self._speed_source == "wheel_encoder" else state.speed_at or state.gps_at
+        )
+        fresh = self._fresh(state.rc_at, now) and self._fresh(source_at, now)
+        if not (driving and fresh and abs(throttle) > MOVING_THROTTLE):
             self._moving_since = None
             return
         if self._moving_since is None:
             self._moving_since = now
-        if now - self._moving_since >= MOVING_FOR_S and abs(speed) < 0.05:
-            fix = (
-                "groundspeed needs a GPS fix (indoors there is none): fit the wheel encoder "
-                "(WENC_* in hardware/ardupilot/rover.param) and use --robot.speed_source=auto"
-                if self._speed_source == "groundspeed"
-                else "check the wheel encoder's wiring and WENC_CPR / WENC_RADIUS"
-            )
+        if now - self._moving_since < MOVING_FOR_S or abs(speed) >= 0.05:
+            return
+        gps_moving = self._fresh(state.speed_at, now) and (state.groundspeed or 0.0) > MOVING_GROUNDSPEED
+        if self._speed_source == "wheel_encoder" and cfg.speed_source == "auto" and gps_moving:
+            self._encoder_still = True  # the next frame's speed comes from groundspeed
             self._warn_once(
-                "moving",
-                f"the throttle has been at {throttle:+.2f} for {MOVING_FOR_S:g} s but speed.vel "
-                f"({self._speed_source}) reads 0: {fix}",
+                "encoder still",
+                f"the wheel encoder has counted nothing for {MOVING_FOR_S:g} s while GPS groundspeed "
+                f"reads {state.groundspeed:.1f} m/s: speed.vel falls back to groundspeed. Check the "
+                f"encoder's wiring (WENC_PINA / WENC_PINB) and WENC_CPR, or set WENC_TYPE 0",
             )
+            return
+        fix = (
+            "groundspeed needs a GPS fix (indoors there is none): fit the wheel encoder "
+            "(WENC_* in hardware/ardupilot/rover.param) and use --robot.speed_source=auto"
+            if self._speed_source == "groundspeed"
+            else "check the wheel encoder's wiring (WENC_PINA / WENC_PINB) and WENC_CPR / WENC_RADIUS"
+        )
+        self._warn_once(
+            "moving",
+            f"the throttle has been at {throttle:+.2f} for {MOVING_FOR_S:g} s but speed.vel "
+            f"({self._speed_source}) reads 0: {fix}",
+        )
 
     def _warn_once(self, key: str, message: str) -> None:
         if key not in self._warned:

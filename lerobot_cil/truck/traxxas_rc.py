@@ -19,10 +19,15 @@ from lerobot_cil.truck.pwm import is_valid_pulse
 
 logger = logging.getLogger(__name__)
 
+FS_THR_VALUE_DEFAULT = 910  # ArduPilot's default (and rover.param's): a throttle pulse below is failsafe
+
 
 class TraxxasRC(Teleoperator):
     config_class = TraxxasRCConfig
     name = "traxxas_rc"
+
+    def __str__(self) -> str:
+        return f"{self.__class__.__name__} {self.id}" if self.id else self.__class__.__name__  # no "None ..."
 
     def __init__(self, config: TraxxasRCConfig):
         super().__init__(config)
@@ -78,13 +83,18 @@ class TraxxasRC(Teleoperator):
         steer = state.rc_channels[cfg.stick_steering_channel - 1]
         throttle = state.rc_channels[cfg.stick_throttle_channel - 1]
         fresh = state.rc_at is not None and now - state.rc_at <= cfg.rc_timeout_s
-        if not (fresh and is_valid_pulse(steer) and is_valid_pulse(throttle)):
+        # The receiver's failsafe values (throttle below FS_THR_VALUE, as the robot reads it)
+        # are not the driver's action: neutral, and the robot flags the frame (takeover.pos).
+        failsafe = throttle < state.params.get("FS_THR_VALUE", FS_THR_VALUE_DEFAULT)
+        if not (fresh and is_valid_pulse(steer) and is_valid_pulse(throttle)) or failsafe:
             if not self._stale_warned:
                 logger.warning(
                     "no valid transmitter sticks on channels %d/%d (RC_CHANNELS %s): neutral action",
                     cfg.stick_steering_channel,
                     cfg.stick_throttle_channel,
-                    "stale" if not fresh else f"{steer}/{throttle} µs",
+                    "stale"
+                    if not fresh
+                    else f"{steer}/{throttle} µs" + (": the receiver's failsafe values" if failsafe else ""),
                 )
                 self._stale_warned = True
             return {STEERING_COLUMN: 0.0, THROTTLE_COLUMN: 0.0}
