@@ -266,15 +266,16 @@ def test_wheel_distance_rides_the_extra1_stream_set_at_boot_or_by_request_data_s
         def rate() -> float:
             client.recv("WHEEL_DISTANCE")
             start, count = time.monotonic(), 0
-            while time.monotonic() - start < 1.2:
+            while time.monotonic() - start < 2.0:
                 count += client.recv("WHEEL_DISTANCE", timeout=1.2) is not None
             return count / (time.monotonic() - start)
 
+        # 1 Hz against 10 Hz nominal, with margins wide enough for a loaded 2-core machine
         client.conn.mav.param_set_send(1, 1, b"MAV3_EXTRA1", 10, 9)
         assert client.recv("PARAM_VALUE").param_value == 10
-        assert rate() < 4  # a changed stream rate waits for a reboot, as in ArduPilot
+        assert rate() < 2.5  # a changed stream rate waits for a reboot, as in ArduPilot
         client.conn.mav.request_data_stream_send(1, 1, 10, 10, 1)  # MAV_DATA_STREAM_EXTRA1
-        assert rate() > 5  # 10 Hz nominal
+        assert rate() > 3.5
         client.close()
 
 
