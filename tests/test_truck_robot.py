@@ -624,6 +624,27 @@ def test_a_stalled_io_thread_is_a_link_fault_and_the_truck_is_made_safe(rover, r
     assert saw_neutral_after(rover, t)
 
 
+def test_an_io_thread_that_stalls_then_wakes_sends_nothing_after_the_rescue(rover, robot):
+    """The rescue thread sends neutral, then the release; the I/O thread, waking up from its
+    stall, must not run one more tick (its safe state would start over with neutral)."""
+    assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
+    handle, stalls = robot.link.telemetry.handle, []
+
+    def stall_once(msg):
+        if not stalls:
+            stalls.append(time.monotonic())
+            time.sleep(1.0)
+        return handle(msg)
+
+    robot.link.telemetry.handle = stall_once
+    with pytest.raises(LinkFault, match="MAVLink I/O thread stalled"):
+        drive_for(robot, 2.0)
+    assert wait_until(lambda: stalls and time.monotonic() > stalls[0] + 1.0 + 0.3, 2.0)  # it woke
+    woke = stalls[0] + 1.0
+    assert released(rover)
+    assert not [r for r in rover.received if r.at >= woke and r.values[0] not in (0, 65535)]
+
+
 def test_disconnect_holds_neutral_for_safe_neutral_s_before_the_release(rover):
     robot = make_robot(rover, safe_neutral_s=0.3)
     robot.connect()

@@ -315,8 +315,8 @@ class MavlinkLink:
 
     def rescue_stalled(self) -> None:
         """The I/O thread is stuck (blocked, not failed): send neutral, then release, from a
-        thread of our own, and stop the stuck one should it ever wake. Best effort: the stuck
-        thread may be stuck in the port itself."""
+        thread of our own, and stop the stuck one should it ever wake: it sends nothing more
+        (no tick, no heartbeat). Best effort: the stuck thread may be stuck in the port itself."""
         if self._rescue is not None:
             return
         self._stop.set()
@@ -501,6 +501,8 @@ class MavlinkLink:
                     deadline = next_control  # none, or one the last tick has dealt with already
                 due = min(next_control, deadline)
                 self._sleep_until(min(due, next_heartbeat))
+                if self._stop.is_set():
+                    break  # closed, or rescued while stalled: the rescue's release is the last word
                 now = self.loop_at = time.monotonic()
                 if now >= next_heartbeat:
                     self._safe_send(
@@ -521,6 +523,8 @@ class MavlinkLink:
                 if control is not None and (woken or now >= due):
                     last_tick = now
                     channels = control(now)
+                    if self._stop.is_set():
+                        break  # the tick itself stalled and was rescued meanwhile
                     if channels is not None:
                         self._safe_send(lambda mav, c=channels: self.send_override(mav, c))
                     next_control = now + self.control_period
@@ -528,6 +532,8 @@ class MavlinkLink:
                     next_control = now + self.control_period
         except BaseException as e:  # the robot sees `error` and raises; the truck is made safe first
             self.error = e
+            if self._rescue is not None:
+                return  # rescued already: the truck got its neutral and release
             logger.error("MAVLink I/O thread on %s failed: %r; sending neutral, then release", self.url, e)
             self._emergency_stop()
 
