@@ -645,6 +645,37 @@ def test_an_io_thread_that_stalls_then_wakes_sends_nothing_after_the_rescue(rove
     assert not [r for r in rover.received if r.at >= woke and r.values[0] not in (0, 65535)]
 
 
+def test_a_stall_holding_the_robot_lock_is_a_link_fault_not_a_hang(rover, robot):
+    """A tick stuck with the robot's lock held: send_action and get_observation must not wait
+    on the lock forever but report the stall, and the truck is made safe from another thread."""
+    assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
+    tick, stuck = robot.link._control, threading.Event()
+
+    def stuck_tick(now):
+        with robot._lock:
+            stuck.set()
+            time.sleep(3.0)  # long enough; it ends so that a failing test ends too
+        return tick(now)
+
+    robot.link._control = stuck_tick
+    assert stuck.wait(1.0)
+    for call in (lambda: robot.send_action(DRIVE), robot.get_observation):
+        t, raised = time.perf_counter(), []
+
+        def caller(call=call, raised=raised):
+            with pytest.raises(LinkFault, match="MAVLink I/O thread stalled") as e:
+                call()
+            raised.append(e.value)
+
+        thread = threading.Thread(target=caller, daemon=True)  # before the fix it waited forever
+        thread.start()
+        thread.join(0.3 + 0.2 + SLACK_S)
+        assert raised and time.perf_counter() - t < 0.3 + 0.2 + SLACK_S
+    assert wait_until(lambda: released(rover), robot.config.safe_neutral_s + SLACK_S)
+    assert saw_neutral_after(rover, t - 1.0)
+    robot.disconnect()
+
+
 def test_disconnect_holds_neutral_for_safe_neutral_s_before_the_release(rover):
     robot = make_robot(rover, safe_neutral_s=0.3)
     robot.connect()

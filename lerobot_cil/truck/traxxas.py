@@ -12,6 +12,8 @@ whether they may be sent (see safety.py for the stops and what ends each).
 import logging
 import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import cached_property
 from threading import Lock
 from typing import Any
@@ -410,8 +412,10 @@ class TraxxasRobot(Robot):
         neutral = dict(self._neutral)
         release = dict.fromkeys(self._neutral)
         overriding = link.overriding
-        hold = self._neutral_left(time.monotonic()) if overriding else 0.0
-        if hold > 0:  # the same safe state as a fault: neutral for safe_neutral_s, then release
+        hold = self._neutral_left(link, time.monotonic()) if overriding else 0.0
+        if hold is None:  # a tick stuck holding the robot's lock: the I/O thread is rescued
+            link.rescue_stalled()
+        elif hold > 0:  # the same safe state as a fault: neutral for safe_neutral_s, then release
             link.set_control(lambda now: dict(neutral), neutral, hold)
             time.sleep(hold)
         link.set_control(None)
@@ -426,8 +430,9 @@ class TraxxasRobot(Robot):
 
         if self.config.disarm_on_disconnect:
             link.command_long(400, 0.0)  # MAV_CMD_COMPONENT_ARM_DISARM
-        with self._lock:
+        if self._lock.acquire(timeout=self._stall_limit(link)):
             self._supervisor.events.append((time.monotonic(), safety.DISCONNECT))
+            self._lock.release()
         state = link.state()
         release_link(link, final=make_safe)
         errors = []
@@ -456,13 +461,18 @@ class TraxxasRobot(Robot):
                 delay,
             )
 
-    def _neutral_left(self, now: float) -> float:
+    def _neutral_left(self, link: MavlinkLink, now: float) -> float | None:
         """How much longer neutral must be held before a release: all of safe_neutral_s while
-        driving, the rest of it in the safe state's neutral phase."""
-        with self._lock:
+        driving, the rest of it in the safe state's neutral phase. None: a stuck tick holds the
+        robot's lock (the stall rescue sends neutral, then the release)."""
+        if not self._lock.acquire(timeout=self._stall_limit(link)):
+            return None
+        try:
             sup = self._supervisor
             since = sup.safe_since if sup.safe_reason is not None and sup.safe_since is not None else now
             return max(0.0, sup.safe_neutral_s - (now - since))
+        finally:
+            self._lock.release()
 
     # ---------------------------------------------------------------- the I/O thread's tick
     def _control_tick(self, now: float) -> dict[int, int | None] | None:
@@ -571,15 +581,34 @@ class TraxxasRobot(Robot):
         return None
 
     # ---------------------------------------------------------------- errors
+    @staticmethod
+    def _stall_limit(link: MavlinkLink) -> float:
+        return max(STALL_PERIODS * link.control_period, STALL_MIN_S)
+
     def _raise_if_stalled(self, link: MavlinkLink) -> None:
         """The I/O thread runs every fault check in its own tick, so one that is blocked (not
         failed) reports nothing itself: the calling thread notices and makes the truck safe."""
-        limit = max(STALL_PERIODS * link.control_period, STALL_MIN_S)
+        limit = self._stall_limit(link)
         stalled = link.stalled_for()
         if stalled <= limit or not link.is_open:
             return
+        self._stalled(link, f"no wake-up for {stalled:.2f} s (limit {limit:.2f} s)")
+
+    @contextmanager
+    def _locked(self, link: MavlinkLink) -> Iterator[None]:
+        """The robot's lock for a caller's thread. The I/O thread takes it in every tick, so one
+        that stalls holding it would block the caller forever, unreported: wait the stall limit
+        at most, then report the stall and make the truck safe from another thread."""
+        limit = self._stall_limit(link)
+        if not self._lock.acquire(timeout=limit):
+            self._stalled(link, f"the robot's lock held for over {limit:.2f} s (by a stuck tick)")
+        try:
+            yield
+        finally:
+            self._lock.release()
+
+    def _stalled(self, link: MavlinkLink, detail: str) -> None:
         link.rescue_stalled()
-        detail = f"no wake-up for {stalled:.2f} s (limit {limit:.2f} s)"
         if self._lock.acquire(timeout=0.1):  # the stuck thread may hold it
             try:
                 self._supervisor.latch(safety.IO_STALLED, detail)
@@ -594,7 +623,7 @@ class TraxxasRobot(Robot):
     def _raise_if_faulted(self, link: MavlinkLink) -> None:
         self._raise_if_stalled(link)
         if link.error is not None:
-            with self._lock:
+            with self._locked(link):
                 self._supervisor.latch(safety.IO_FAILURE, repr(link.error))
             raise LinkFault(
                 f"the MAVLink I/O thread failed ({link.error!r}); it sent neutral, then released the "
@@ -602,7 +631,7 @@ class TraxxasRobot(Robot):
             ) from link.error
         if not link.is_open:
             raise LinkFault(f"the MAVLink link to the autopilot died ({link.url})")
-        with self._lock:
+        with self._locked(link):
             reason, detail = self._supervisor.latched, self._supervisor.latched_detail
         if reason is None:
             return
@@ -644,7 +673,7 @@ class TraxxasRobot(Robot):
             try:
                 obs[name] = cam.read_latest(max_age_ms=self.config.camera_max_age_ms)
             except Exception as e:
-                with self._lock:
+                with self._locked(link):
                     self._supervisor.latch(f"{safety.CAMERA_LOST}: {name}", str(e))
                 link.wake()
                 raise CameraFault(
@@ -764,7 +793,7 @@ class TraxxasRobot(Robot):
         except (TypeError, ValueError):
             steering = throttle = math.nan
         if not (math.isfinite(steering) and math.isfinite(throttle)):
-            with self._lock:
+            with self._locked(link):
                 self._supervisor.reject(safety.NON_FINITE, now)
             link.wake()
             logger.warning("non-finite action %s refused: truck neutral, overrides released", action)
@@ -782,7 +811,7 @@ class TraxxasRobot(Robot):
             ch.steering: self.config.steering_pwm.to_pwm(sent_steering),
             ch.throttle: self.config.throttle_pwm.to_pwm(sent_throttle),
         }
-        with self._lock:
+        with self._locked(link):
             self._supervisor.drive(pulses, now)
         link.wake()
         self._last_sent = {STEERING_COLUMN: sent_steering, THROTTLE_COLUMN: sent_throttle}
