@@ -50,7 +50,8 @@ def all_pass(found: dict[str, str]) -> bool:
     """Every row passed; where the mode switch ended up is a note, not a failure."""
     mode = "mode for connect()"
     others = {name: result for name, result in found.items() if name != mode}
-    wanted = {name: "PASS" for name in ROWS if name not in (mode, "transmitter off shows")}
+    wanted = {name: "PASS" for name in ROWS if name != mode}
+    wanted["transmitter off shows"] = "NOTE"  # not run: off by default
     return others == wanted and found.get(mode) in ("PASS", "NOTE")
 
 
@@ -84,6 +85,7 @@ def test_truck_check_passes_a_well_set_up_truck(capsys):
     assert code == 0, out
     assert all_pass(rows(out)), out
     assert "0 failed or not run" in out
+    assert "not checked (off by default)" in out and "--transmitter_off_check=true" in out
 
 
 def test_truck_check_fails_a_badly_set_up_truck_and_says_how_to_fix_it(capsys):

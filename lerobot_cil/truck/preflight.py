@@ -592,8 +592,10 @@ def _transmitter_off_check(link: MavlinkLink, cfg: TraxxasRobotConfig, params: d
     fix = (
         f"do not drive: set the receiver's failsafe to preset values with ch{ch.throttle} and "
         f"ch{ch.stick_throttle} at 900 µs (below FS_THR_VALUE {threshold:g}), not 'hold' or 'no "
-        f"pulses'; with an SBUS / FPort / CRSF receiver also set RC_OPTIONS bit 2 (+4), or ArduPilot "
-        f"drops its failsafe frames and reports the last sticks (hardware/README.md, 'Transmitter')"
+        f"pulses'; with an SBUS / FPort receiver also set RC_OPTIONS bit 2 (+4), or ArduPilot drops "
+        f"its failsafe frames and reports the last sticks; a CRSF/ELRS receiver flags nothing (bit 2 "
+        f"changes nothing): it must keep sending frames with those set positions, one that stops "
+        f"sending shows nothing while the companion overrides (hardware/README.md, 'Transmitter')"
     )
     return Check("transmitter off shows", lost, detail, "" if lost else fix)
 
@@ -623,6 +625,17 @@ def run_checks(
         checks.append(_mode_now_check(cfg, link.state(), params))
         if transmitter_off_s is not None:
             checks.append(_transmitter_off_check(link, cfg, params, transmitter_off_s))
+        else:
+            checks.append(
+                Check(
+                    "transmitter off shows",
+                    False,
+                    "not checked (off by default): nothing shows yet that a transmitter loss reaches the companion",
+                    "with the truck on blocks, run `lerobot-cil truck-check ... --transmitter_off_check=true` "
+                    "and switch the transmitter off when asked (hardware/README.md, 'Transmitter')",
+                    advisory=True,
+                )
+            )
     finally:
         link.close(lambda mav: link.send_override(mav, dict.fromkeys(cfg.channels.overridden())))
     checks.append(_camera_check(cfg))
