@@ -9,6 +9,7 @@ from contextlib import contextmanager
 import pytest
 
 from lerobot_cil import cli
+from lerobot_cil.truck import preflight
 from lerobot_cil.truck.fake_autopilot import FakeRover, read_param_file
 from lerobot_cil.truck.frame_server import FrameServer, pattern_source
 from lerobot_cil.truck.mavlink_link import import_mavutil
@@ -39,11 +40,44 @@ ROWS = (
     "transmitter off shows",
     "cameras delivering",
 )
-HANDS_OFF_S = 4.0  # the driver keeps off the sticks while truck-check probes the overrides
 
 
-def driver(t: float) -> dict[int, int]:
-    return exercise_transmitter(t, hands_off_s=HANDS_OFF_S)
+class Driver:
+    """A driver who keeps off the sticks until truck-check says to move them (its watch prompt),
+    then works every stick and switch: the override probe before it gets hands off however long
+    it takes on a loaded machine (no fixed hands-off time to outlast). And who switches the
+    transmitter off `off_after_s` after truck-check asks (`receiver_failsafe` on `rover`)."""
+
+    def __init__(self, monkeypatch, rover_failsafe: dict[int, int] | None = None, off_after_s: float = 0.3):
+        self.told_at: float | None = None
+        self.rover: FakeRover | None = None
+        watch, off_check = preflight._watch, preflight._transmitter_off_check
+
+        def watching(*args, **kwargs):
+            self.told_at = time.monotonic()
+            return watch(*args, **kwargs)
+
+        def switching_off(*args, **kwargs):
+            if self.rover is not None and rover_failsafe is not None:
+                rover = self.rover
+                timer = threading.Timer(
+                    off_after_s, lambda: setattr(rover, "receiver_failsafe", rover_failsafe)
+                )
+                timer.start()
+            return off_check(*args, **kwargs)
+
+        monkeypatch.setattr(preflight, "_watch", watching)
+        monkeypatch.setattr(preflight, "_transmitter_off_check", switching_off)
+
+    def __call__(self, t: float) -> dict[int, int]:
+        if self.told_at is None:
+            return exercise_transmitter(0.0, hands_off_s=math.inf)
+        return exercise_transmitter(time.monotonic() - self.told_at)
+
+
+@pytest.fixture
+def driver(monkeypatch) -> Driver:
+    return Driver(monkeypatch)
 
 
 def all_pass(found: dict[str, str]) -> bool:
@@ -73,7 +107,7 @@ def truck_check(url: str, *flags: str, capsys) -> tuple[int, str]:
     return code, capsys.readouterr().out
 
 
-def test_truck_check_passes_a_well_set_up_truck(capsys):
+def test_truck_check_passes_a_well_set_up_truck(capsys, driver):
     params = dict(GOOD)  # rover.param: WENC_TYPE 1 (the fake's encoder counts what it drives)
     with (
         FakeRover(params=params, radio_script=driver, heartbeat_s=0.2) as rover,
@@ -88,7 +122,7 @@ def test_truck_check_passes_a_well_set_up_truck(capsys):
     assert "not checked (off by default)" in out and "--transmitter_off_check=true" in out
 
 
-def test_truck_check_fails_a_badly_set_up_truck_and_says_how_to_fix_it(capsys):
+def test_truck_check_fails_a_badly_set_up_truck_and_says_how_to_fix_it(capsys, driver):
     # An old firmware (3.5: SYSID_MYGCS, not 4.7's MAV_GCS_SYSID) set up for another companion.
     old_names = {k: v for k, v in GOOD.items() if not k.startswith(("MAV_SYSID", "MAV_GCS_SYSID"))}
     bad = {
@@ -174,17 +208,20 @@ def test_truck_check_never_overrides_a_truck_that_could_move(capsys):
 
 
 def test_truck_check_asks_for_the_transmitter_off_and_sees_an_sbus_failsafe_only_with_rc_options_bit_2(
-    capsys,
+    capsys, monkeypatch
 ):
     flags = ("--robot.cameras={}", "--duration_s=1", "--transmitter_off_check=true", "--transmitter_off_s=2")
     for options, shows in ((32, False), (36, True)):
-        with FakeRover(params={**GOOD, "RC_OPTIONS": options}, radio_script=driver, armed=False) as rover:
-            timer = threading.Timer(2.5, lambda r=rover: setattr(r, "receiver_failsafe", {3: 900, 4: 900}))
-            timer.start()
-            try:
-                _, out = truck_check(f"udpout:127.0.0.1:{rover.port}", *flags, capsys=capsys)
-            finally:
-                timer.cancel()
+        with (
+            monkeypatch.context() as patched,
+            FakeRover(
+                params={**GOOD, "RC_OPTIONS": options},
+                radio_script=(driver := Driver(patched, rover_failsafe={3: 900, 4: 900})),
+                armed=False,
+            ) as rover,
+        ):
+            driver.rover = rover
+            _, out = truck_check(f"udpout:127.0.0.1:{rover.port}", *flags, capsys=capsys)
         assert "Switch the transmitter OFF now" in out
         assert rows(out)["transmitter off shows"] == ("PASS" if shows else "FAIL"), out
         if not shows:
@@ -201,7 +238,7 @@ def _forward_heartbeat(conn) -> None:
 
 
 @contextmanager
-def exercising(sitl: Sitl):
+def exercising(sitl: Sitl, driver: Driver):
     """The driver works the SITL transmitter through every stick and switch position."""
     stop = threading.Event()
 
@@ -223,17 +260,20 @@ def exercising(sitl: Sitl):
 
 @pytest.mark.sitl
 @pytest.mark.skipif(sitl_binary() is None, reason="no ArduPilot Rover SITL (ARDUPILOT_SITL_BIN)")
-def test_truck_check_on_arduPilot_with_rover_param_and_with_its_defaults(capsys):
+def test_truck_check_on_arduPilot_with_rover_param_and_with_its_defaults(capsys, monkeypatch):
     # rover.param as the hardware guide says, with SITL's simulated wheel encoder for the real one.
     sim_wheels = {"WENC_TYPE": 10, "WENC_POS_Y": 0.1, "ARMING_CHECK": 0}
     with (
         Sitl(params=sim_wheels, param_files=(ROVER_PARAM_FILE,), radio=list(SITL_RADIO)) as sitl,
-        exercising(sitl),
+        exercising(sitl, Driver(monkeypatch)),
     ):
         code, out = truck_check(sitl.companion_url, "--robot.cameras={}", capsys=capsys)
     assert code == 0, out
     assert all_pass(rows(out)), out
-    with Sitl(radio=list(SITL_RADIO)) as sitl, exercising(sitl):  # ArduPilot's defaults: not for this truck
+    with (
+        Sitl(radio=list(SITL_RADIO)) as sitl,
+        exercising(sitl, Driver(monkeypatch)),
+    ):  # ArduPilot's defaults: not for this truck
         code, out = truck_check(sitl.companion_url, "--robot.cameras={}", capsys=capsys)
     assert code == 1
     failed = {name for name, result in rows(out).items() if result == "FAIL"}

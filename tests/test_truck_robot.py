@@ -701,7 +701,11 @@ def test_an_sbus_receiver_failsafe_shows_only_with_rc_options_bit_2():
             robot.connect()
             assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
             rover.receiver_failsafe = {3: 900, 4: 900}
-            drive_for(robot, 0.6)
+            if stops:
+                drive_for(robot, 0.6)  # failsafe positions: at once
+            else:  # nothing stops it: not the failsafe positions, nor any timeout (the longest + 1 s)
+                cfg = robot.config
+                drive_for(robot, max(cfg.rc_timeout_s, cfg.override_check_s, cfg.vehicle_timeout_s) + 1.0)
             assert (robot.disengaged or "").startswith(safety.RECEIVER_FAILSAFE) is stops
             assert released(rover) is stops
             robot.disconnect()
