@@ -10,10 +10,12 @@ import pytest
 
 from lerobot_cil import cli
 from lerobot_cil.truck import preflight
+from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.fake_autopilot import FakeRover, read_param_file
 from lerobot_cil.truck.frame_server import FrameServer, pattern_source
 from lerobot_cil.truck.mavlink_link import import_mavutil
 from lerobot_cil.truck.sitl import SITL_RADIO, Sitl, sitl_binary
+from lerobot_cil.truck.telemetry import VehicleState
 from lerobot_cil.truck.testing import ROVER_PARAM_FILE, exercise_transmitter, zmq_cameras_cli
 
 GOOD = {**read_param_file(ROVER_PARAM_FILE), "ARMING_CHECK": 0}
@@ -285,3 +287,19 @@ def test_truck_check_without_an_autopilot_is_one_clear_fail(capsys):
     code, out = truck_check("/dev/ttyNOPE", capsys=capsys)
     assert code == 1 and rows(out) == {"autopilot found": "FAIL"}
     assert "/dev/ttyNOPE does not exist" in out
+
+
+@pytest.mark.parametrize("speed_source", ["auto", "wheel_encoder"])
+def test_speed_source_advice_knows_whether_an_encoder_is_set_up(speed_source):
+    cfg = TraxxasRobotConfig(cameras={}, speed_source=speed_source)
+
+    def advice(params: dict) -> str:
+        (row,) = [c for c in preflight._link_checks(cfg, VehicleState(), params) if c.name == "speed source"]
+        assert not row.ok
+        return row.fix
+
+    assert "WENC_TYPE is 1 but no WHEEL_DISTANCE arrives: check the encoder's wiring" in advice(
+        {"WENC_TYPE": 1}
+    )
+    assert "fit the wheel encoder" not in advice({"WENC_TYPE": 1})
+    assert "fit the wheel encoder" in advice({"WENC_TYPE": 0})

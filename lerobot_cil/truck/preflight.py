@@ -486,6 +486,14 @@ def _link_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str,
     )
     source = cfg.speed_source
     wheel = state.wheel_count > 0
+    wenc = int(params.get("WENC_TYPE", 0))
+    no_wheel_fix = (
+        f"WENC_TYPE is {wenc} but no WHEEL_DISTANCE arrives: check the encoder's wiring and its WENC_* "
+        f"pins (WENC_PINA/WENC_PINB), and the link's bandwidth (EXTRA1 asked at 10 Hz)"
+        if wenc
+        else "fit the wheel encoder and set WENC_TYPE 1 (rover.param), and check the link's bandwidth "
+        "(EXTRA1 asked at 10 Hz)"
+    )
     if source == "auto":
         source = "wheel_encoder" if wheel else "groundspeed"
     if source == "wheel_encoder":
@@ -500,7 +508,9 @@ def _link_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str,
                 else "wheel encoder asked for, no WHEEL_DISTANCE",
                 ""
                 if ok
-                else "WENC_TYPE 1 (rover.param), the encoder's wiring, and the link's bandwidth (EXTRA1 asked at 10 Hz)",
+                else no_wheel_fix
+                if not wheel
+                else "the link's bandwidth (EXTRA1 asked at 10 Hz) and the encoder's wiring",
             )
         )
     else:
@@ -512,7 +522,9 @@ def _link_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str,
                 f"groundspeed: GPS fix type {fix}" + ("" if fix >= 3 else " (no 3D fix: speed.vel reads 0)"),
                 ""
                 if fix >= 3
-                else "outdoors with a GPS, or fit the wheel encoder (WENC_TYPE 1) and use --robot.speed_source=auto",
+                else "outdoors with a GPS, or fit the wheel encoder (WENC_TYPE 1) and use --robot.speed_source=auto"
+                if not wenc
+                else f"outdoors with a GPS; or for the wheel encoder: {no_wheel_fix}",
             )
         )
     return checks
