@@ -624,6 +624,58 @@ def test_a_stalled_io_thread_is_a_link_fault_and_the_truck_is_made_safe(rover, r
     assert saw_neutral_after(rover, t)
 
 
+def test_an_io_thread_that_stalls_then_wakes_sends_nothing_after_the_rescue(rover, robot):
+    """The rescue thread sends neutral, then the release; the I/O thread, waking up from its
+    stall, must not run one more tick (its safe state would start over with neutral)."""
+    assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
+    handle, stalls = robot.link.telemetry.handle, []
+
+    def stall_once(msg):
+        if not stalls:
+            stalls.append(time.monotonic())
+            time.sleep(1.0)
+        return handle(msg)
+
+    robot.link.telemetry.handle = stall_once
+    with pytest.raises(LinkFault, match="MAVLink I/O thread stalled"):
+        drive_for(robot, 2.0)
+    assert wait_until(lambda: stalls and time.monotonic() > stalls[0] + 1.0 + 0.3, 2.0)  # it woke
+    woke = stalls[0] + 1.0
+    assert released(rover)
+    assert not [r for r in rover.received if r.at >= woke and r.values[0] not in (0, 65535)]
+
+
+def test_a_stall_holding_the_robot_lock_is_a_link_fault_not_a_hang(rover, robot):
+    """A tick stuck with the robot's lock held: send_action and get_observation must not wait
+    on the lock forever but report the stall, and the truck is made safe from another thread."""
+    assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
+    tick, stuck = robot.link._control, threading.Event()
+
+    def stuck_tick(now):
+        with robot._lock:
+            stuck.set()
+            time.sleep(3.0)  # long enough; it ends so that a failing test ends too
+        return tick(now)
+
+    robot.link._control = stuck_tick
+    assert stuck.wait(1.0)
+    for call in (lambda: robot.send_action(DRIVE), robot.get_observation):
+        t, raised = time.perf_counter(), []
+
+        def caller(call=call, raised=raised):
+            with pytest.raises(LinkFault, match="MAVLink I/O thread stalled") as e:
+                call()
+            raised.append(e.value)
+
+        thread = threading.Thread(target=caller, daemon=True)  # before the fix it waited forever
+        thread.start()
+        thread.join(0.3 + 0.2 + SLACK_S)
+        assert raised and time.perf_counter() - t < 0.3 + 0.2 + SLACK_S
+    assert wait_until(lambda: released(rover), robot.config.safe_neutral_s + SLACK_S)
+    assert saw_neutral_after(rover, t - 1.0)
+    robot.disconnect()
+
+
 def test_disconnect_holds_neutral_for_safe_neutral_s_before_the_release(rover):
     robot = make_robot(rover, safe_neutral_s=0.3)
     robot.connect()
@@ -649,7 +701,11 @@ def test_an_sbus_receiver_failsafe_shows_only_with_rc_options_bit_2():
             robot.connect()
             assert drive_until(robot, lambda: rover.overridden() == [1, 3], DRIVE)
             rover.receiver_failsafe = {3: 900, 4: 900}
-            drive_for(robot, 0.6)
+            if stops:
+                drive_for(robot, 0.6)  # failsafe positions: at once
+            else:  # nothing stops it: not the failsafe positions, nor any timeout (the longest + 1 s)
+                cfg = robot.config
+                drive_for(robot, max(cfg.rc_timeout_s, cfg.override_check_s, cfg.vehicle_timeout_s) + 1.0)
             assert (robot.disengaged or "").startswith(safety.RECEIVER_FAILSAFE) is stops
             assert released(rover) is stops
             robot.disconnect()

@@ -486,6 +486,14 @@ def _link_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str,
     )
     source = cfg.speed_source
     wheel = state.wheel_count > 0
+    wenc = int(params.get("WENC_TYPE", 0))
+    no_wheel_fix = (
+        f"WENC_TYPE is {wenc} but no WHEEL_DISTANCE arrives: check the encoder's wiring and its WENC_* "
+        f"pins (WENC_PINA/WENC_PINB), and the link's bandwidth (EXTRA1 asked at 10 Hz)"
+        if wenc
+        else "fit the wheel encoder and set WENC_TYPE 1 (rover.param), and check the link's bandwidth "
+        "(EXTRA1 asked at 10 Hz)"
+    )
     if source == "auto":
         source = "wheel_encoder" if wheel else "groundspeed"
     if source == "wheel_encoder":
@@ -500,7 +508,9 @@ def _link_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str,
                 else "wheel encoder asked for, no WHEEL_DISTANCE",
                 ""
                 if ok
-                else "WENC_TYPE 1 (rover.param), the encoder's wiring, and the link's bandwidth (EXTRA1 asked at 10 Hz)",
+                else no_wheel_fix
+                if not wheel
+                else "the link's bandwidth (EXTRA1 asked at 10 Hz) and the encoder's wiring",
             )
         )
     else:
@@ -512,7 +522,9 @@ def _link_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str,
                 f"groundspeed: GPS fix type {fix}" + ("" if fix >= 3 else " (no 3D fix: speed.vel reads 0)"),
                 ""
                 if fix >= 3
-                else "outdoors with a GPS, or fit the wheel encoder (WENC_TYPE 1) and use --robot.speed_source=auto",
+                else "outdoors with a GPS, or fit the wheel encoder (WENC_TYPE 1) and use --robot.speed_source=auto"
+                if not wenc
+                else f"outdoors with a GPS; or for the wheel encoder: {no_wheel_fix}",
             )
         )
     return checks
@@ -592,8 +604,10 @@ def _transmitter_off_check(link: MavlinkLink, cfg: TraxxasRobotConfig, params: d
     fix = (
         f"do not drive: set the receiver's failsafe to preset values with ch{ch.throttle} and "
         f"ch{ch.stick_throttle} at 900 µs (below FS_THR_VALUE {threshold:g}), not 'hold' or 'no "
-        f"pulses'; with an SBUS / FPort / CRSF receiver also set RC_OPTIONS bit 2 (+4), or ArduPilot "
-        f"drops its failsafe frames and reports the last sticks (hardware/README.md, 'Transmitter')"
+        f"pulses'; with an SBUS / FPort receiver also set RC_OPTIONS bit 2 (+4), or ArduPilot drops "
+        f"its failsafe frames and reports the last sticks; a CRSF/ELRS receiver flags nothing (bit 2 "
+        f"changes nothing): it must keep sending frames with those set positions, one that stops "
+        f"sending shows nothing while the companion overrides (hardware/README.md, 'Transmitter')"
     )
     return Check("transmitter off shows", lost, detail, "" if lost else fix)
 
@@ -623,6 +637,17 @@ def run_checks(
         checks.append(_mode_now_check(cfg, link.state(), params))
         if transmitter_off_s is not None:
             checks.append(_transmitter_off_check(link, cfg, params, transmitter_off_s))
+        else:
+            checks.append(
+                Check(
+                    "transmitter off shows",
+                    False,
+                    "not checked (off by default): nothing shows yet that a transmitter loss reaches the companion",
+                    "with the truck on blocks, run `lerobot-cil truck-check ... --transmitter_off_check=true` "
+                    "and switch the transmitter off when asked (hardware/README.md, 'Transmitter')",
+                    advisory=True,
+                )
+            )
     finally:
         link.close(lambda mav: link.send_override(mav, dict.fromkeys(cfg.channels.overridden())))
     checks.append(_camera_check(cfg))
