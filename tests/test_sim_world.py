@@ -318,12 +318,17 @@ def test_not_every_driver_yields_to_the_ego_car():
     assert traffic.taken_from_ego == 1  # what the benchmark records as gave_way
 
 
-def test_the_ego_car_gives_way_to_a_driver_that_takes_its_intersection():
+def _expert_on_a_one_turn_route():
     town = make_town("town1")
     route = task_route(town, "one_turn", np.random.default_rng([0, TASKS.index("one_turn")]))
     sim = Simulation(town, route)
     expert = ExpertAgent()
     expert.reset(sim)
+    return sim, route, expert
+
+
+def test_the_ego_car_gives_way_to_a_driver_that_takes_its_intersection():
+    sim, route, expert = _expert_on_a_one_turn_route()
     node, _, s_enter, _ = route.turns[0]
     while sim.traffic.holders.get(node) != sim.traffic.EGO:  # drive until the ego car claims it
         sim.step(*expert.act(sim))
@@ -372,11 +377,7 @@ def test_a_walker_held_up_by_a_stopped_car_turns_back():
 
 
 def test_the_log_shows_a_junction_the_car_never_left():
-    town = make_town("town1")
-    route = task_route(town, "one_turn", np.random.default_rng([0, TASKS.index("one_turn")]))
-    sim = Simulation(town, route)
-    expert = ExpertAgent()
-    expert.reset(sim)
+    sim, route, expert = _expert_on_a_one_turn_route()
     node, command, s_enter, _ = route.turns[0]
     while sim.progress.s < s_enter + 2.0:  # into the junction, then stop there
         sim.step(*expert.act(sim))
