@@ -21,6 +21,8 @@ ACTION_NAMES: Final = (STEERING_COLUMN, THROTTLE_COLUMN)
 
 # Cameras: `center` is the only one used at test time; `left`/`right` are yawed +-30 degrees.
 CAMERA_NAMES: Final = ("center", "left", "right")
+# Which way each side camera is turned (+1: left); the steering correction steers the other way.
+SIDE_CAMERA_YAW_SIGN: Final = {"left": 1.0, "right": -1.0}
 IMAGE_KEY_PREFIX: Final = "observation.images."
 STATE_KEY: Final = "observation.state"
 ACTION_KEY: Final = "action"

@@ -106,10 +106,10 @@ def drive(rng: np.random.Generator, frames: int) -> list[Scene]:
     return scenes
 
 
-def frame_dict(scene: Scene, cameras: tuple[str, ...], height: int, width: int) -> dict:
+def frame_dict(scene: Scene, cameras: tuple[str, ...], height: int, width: int, extra_state: int = 0) -> dict:
     shifts = {"center": 0.0, "left": SIDE_CAMERA_SHIFT, "right": -SIDE_CAMERA_SHIFT}
     frame = {image_key(c): render(scene, height, width, shifts[c]) for c in cameras}
-    frame[STATE_KEY] = np.array([scene.speed, scene.command], dtype=np.float32)
+    frame[STATE_KEY] = np.array([scene.speed, scene.command, *[0.0] * extra_state], dtype=np.float32)
     frame[ACTION_KEY] = np.array(expert_action(scene), dtype=np.float32)
     frame["task"] = "drive and obey the command"
     return frame
@@ -136,15 +136,22 @@ def write_command_following_dataset(
     use_videos: bool = True,
     fps: int = 10,
     seed: int = 0,
+    extra_state: tuple[str, ...] = (),
+    speed_scale: float = 1.0,
 ):
-    """Writes the dataset with stock `LeRobotDataset.create` and returns it (finalized)."""
+    """Writes the dataset with stock `LeRobotDataset.create` and returns it (finalized).
+
+    `extra_state` adds state columns (zeros) after speed and command, and `speed_scale` scales the
+    recorded speeds: another robot's layout and speed range, for fine-tuning tests.
+    """
     height, width = image_size
     rng = np.random.default_rng(seed)
-    features = contract_features(cameras, image_size, use_videos)
+    features = contract_features(cameras, image_size, use_videos, extra_state)
     dataset = create_dataset(repo_id, root, fps, features, robot_type="cil_synthetic", use_videos=use_videos)
     for _ in tqdm(range(episodes), desc="Generating episodes", unit="episode"):
         for scene in drive(rng, frames_per_episode):
-            dataset.add_frame(frame_dict(scene, cameras, height, width))
+            scene.speed *= speed_scale
+            dataset.add_frame(frame_dict(scene, cameras, height, width, len(extra_state)))
         dataset.save_episode()
     dataset.finalize()
     return dataset

@@ -13,7 +13,10 @@ from helpers import batch_of, build
 
 from lerobot_cil.contract import LEFT
 from lerobot_cil.policies import BranchedCILConfig
+from lerobot_cil.policies.processor_cil import COMMAND_KEY
+from lerobot_cil.synthetic import write_command_following_dataset
 
+TRUCK_DIAGNOSTICS = ("steering_noise.pos", "takeover.pos")
 LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))
 
 
@@ -70,7 +73,8 @@ def test_lerobot_train_leaves_a_loadable_checkpoint(three_camera_dataset, tmp_pa
     assert action.shape == (2, 2) and torch.isfinite(action).all()
 
 
-def test_fine_tuning_with_policy_path(three_camera_dataset, tmp_path):
+def test_fine_tuning_takes_the_new_datasets_stats_and_columns(three_camera_dataset, tmp_path):
+    """`--policy.path` on another robot's data: 4 state columns, speeds 3x as high."""
     first = tmp_path / "first"
     lerobot_train(
         "--policy.type=cil_branched",
@@ -83,17 +87,28 @@ def test_fine_tuning_with_policy_path(three_camera_dataset, tmp_path):
         output_dir=first,
     )
     base = first / "checkpoints" / "last" / "pretrained_model"
+    truck_root = tmp_path / "truck"
+    truck = write_command_following_dataset(
+        truck_root,
+        repo_id="local/truck_like",
+        episodes=1,
+        frames_per_episode=12,
+        use_videos=False,
+        extra_state=TRUCK_DIAGNOSTICS,
+        speed_scale=3.0,
+        seed=5,
+    )
     second = tmp_path / "second"
     lerobot_train(
         f"--policy.path={base}",
-        "--dataset.repo_id=local/three_cameras",
-        f"--dataset.root={three_camera_dataset}",
+        "--dataset.repo_id=local/truck_like",
+        f"--dataset.root={truck_root}",
         "--steps=2",
         "--batch_size=4",
         "--save_freq=2",
         output_dir=second,
     )
-    tuned, _, _ = load_checkpoint(second / "checkpoints" / "last" / "pretrained_model")
+    tuned, pre, post = load_checkpoint(second / "checkpoints" / "last" / "pretrained_model")
     original, _, _ = load_checkpoint(base)
     assert tuned.config.dtype == "bfloat16"
     changed = [
@@ -101,6 +116,18 @@ def test_fine_tuning_with_policy_path(three_camera_dataset, tmp_path):
         for a, b in zip(tuned.state_dict().values(), original.state_dict().values(), strict=True)
     ]
     assert any(changed), "fine-tuning left every weight as it was"
+    # The post-processing's m/s are the new dataset's, not the checkpoint's.
+    stats = truck.meta.stats["observation.state"]
+    assert tuned.speed_mean.item() == pytest.approx(float(stats["mean"][0]), rel=1e-5)
+    assert tuned.speed_std.item() == pytest.approx(float(stats["std"][0]), rel=1e-5)
+    assert abs(tuned.speed_mean.item() - original.speed_mean.item()) > 1.0
+    # The processors read the new layout: the command from its column, all 4 columns expected.
+    assert tuned.config.state_names == ["speed.vel", "command.pos", *TRUCK_DIAGNOSTICS]
+    observations, _ = env_observations(LEFT, count=2)
+    observations["observation.state"] = torch.tensor([[3.0, LEFT, 0.0, 1.0]] * 2)
+    batch = pre(dict(observations))
+    assert batch[COMMAND_KEY].tolist() == [LEFT, LEFT]
+    assert torch.isfinite(post(tuned.select_action(batch))).all()
 
 
 def test_save_pretrained_round_trip_with_processors(three_camera_dataset, tmp_path):

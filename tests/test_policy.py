@@ -203,8 +203,16 @@ def test_inference_post_processing_flags(dataset):
     assert (policy.select_action(batch)[:, 1] == 0).all()
 
 
-def test_side_cameras_shift_the_steering_label(dataset):
-    policy, pre, _ = build(BranchedCILConfig, dataset, side_camera_probability=1.0, use_augmentation=False)
+@pytest.mark.parametrize("side_cameras", [("left", "right"), ("right", "left")])
+def test_side_cameras_shift_the_steering_label(dataset, side_cameras):
+    """Each side camera gets its own correction, whatever the order it is listed in."""
+    policy, pre, _ = build(
+        BranchedCILConfig,
+        dataset,
+        side_camera_probability=1.0,
+        use_augmentation=False,
+        side_cameras=side_cameras,
+    )
     batch = pre(batch_of(dataset, 8))
     policy.train()
     torch.manual_seed(0)
@@ -252,3 +260,13 @@ def test_config_validation():
         CommandInputCILConfig(conditioning="goal")
     with pytest.raises(ValueError, match="crop"):
         BranchedCILConfig(crop_top=0.6, crop_bottom=0.5)
+    # Everything downstream (datasets, balancing, the simulator) has the contract's 4 commands.
+    with pytest.raises(ValueError, match=r"num_branches must be 4.*0 follow, 1 left, 2 straight, 3 right"):
+        BranchedCILConfig(num_branches=3)
+    with pytest.raises(ValueError, match="num_commands must be 4"):
+        CommandInputCILConfig(num_commands=5)
+    # The augmentation works on [0, 1] pixels inside the policy, after the preprocessor.
+    with pytest.raises(ValueError, match=r"normalization_mapping\['VISUAL'\] must be IDENTITY"):
+        BranchedCILConfig(normalization_mapping={"VISUAL": "MEAN_STD", "STATE": "MEAN_STD"})
+    with pytest.raises(ValueError, match="which way each camera is turned"):
+        BranchedCILConfig(side_cameras=("left", "rear"))

@@ -11,10 +11,15 @@ from typing import Any, Literal
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamConfig
+from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_cil.contract import (
     ACTION_KEY,
     COMMAND_COLUMN,
+    COMMAND_NAMES,
+    IMAGE_KEY_PREFIX,
+    NUM_COMMANDS,
+    SIDE_CAMERA_YAW_SIGN,
     SPEED_COLUMN,
     STATE_KEY,
     STEERING_COLUMN,
@@ -53,7 +58,7 @@ class CILConfig(PreTrainedConfig):
 
     # Inputs and outputs, by name.
     camera: str = "center"
-    side_cameras: tuple[str, ...] = ("left", "right")
+    side_cameras: tuple[str, ...] = ("left", "right")  # matched by name: each one's yaw is known
     speed_column: str = SPEED_COLUMN
     command_column: str = COMMAND_COLUMN
     state_names: list[str] | None = None
@@ -147,6 +152,20 @@ class CILConfig(PreTrainedConfig):
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
         if self.brake_threshold < 0:
             raise ValueError(f"brake_threshold must be >= 0, got {self.brake_threshold}")
+        # The augmentation works on [0, 1] pixels (it clamps, and salt-and-pepper writes 0 and 1)
+        # and runs inside the policy, after the preprocessor: normalized images would break it.
+        if self.normalization_mapping.get("VISUAL", NormalizationMode.IDENTITY) != NormalizationMode.IDENTITY:
+            raise ValueError(
+                "CIL policies take images in [0, 1] and augment them in that range; "
+                "normalization_mapping['VISUAL'] must be IDENTITY "
+                f"(got {self.normalization_mapping['VISUAL']})."
+            )
+        unknown = [c for c in self.side_cameras if c not in SIDE_CAMERA_YAW_SIGN]
+        if unknown:
+            raise ValueError(
+                f"side_cameras {unknown} are not the contract's side cameras {list(SIDE_CAMERA_YAW_SIGN)}: "
+                "the steering correction needs to know which way each camera is turned"
+            )
 
     # --- what LeRobot asks of a policy config -------------------------------------------------
 
@@ -197,7 +216,16 @@ class CILConfig(PreTrainedConfig):
         return None
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, Any]) -> None:
-        """Called by LeRobot's `make_policy` with the dataset's features: keep the column names."""
+        """Called by LeRobot's `make_policy` with the dataset's features: keep the column names.
+
+        When fine-tuning (`--policy.path`), `make_policy` keeps the checkpoint's input features;
+        the state and camera entries are taken from the new dataset here, so that its column
+        layout and frame size are the ones the processors and the checks see.
+        """
+        fresh = dataset_to_policy_features(dataset_features)
+        for key in [STATE_KEY, *(k for k in self.input_features if k.startswith(IMAGE_KEY_PREFIX))]:
+            if key in fresh and key in self.input_features:
+                self.input_features[key] = fresh[key]
         state = dataset_features.get(STATE_KEY)
         if state is not None and state.get("names"):
             self.state_names = _flat_names(state["names"])
@@ -280,12 +308,11 @@ class CILConfig(PreTrainedConfig):
 class BranchedCILConfig(CILConfig):
     """The paper's `branched` network: the command selects one of `num_branches` heads."""
 
-    num_branches: int = 4
+    num_branches: int = NUM_COMMANDS
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.num_branches < 1:
-            raise ValueError(f"num_branches must be >= 1, got {self.num_branches}")
+        _check_command_count("num_branches", self.num_branches)
 
 
 @PreTrainedConfig.register_subclass("cil_command_input")
@@ -301,7 +328,7 @@ class CommandInputCILConfig(CILConfig):
     """
 
     conditioning: Literal["command", "goal", "none"] = "command"
-    num_commands: int = 4
+    num_commands: int = NUM_COMMANDS
     command_fc_sizes: tuple[int, ...] = (128, 128)
     goal_columns: tuple[str, ...] = ()
 
@@ -314,6 +341,7 @@ class CommandInputCILConfig(CILConfig):
                 "conditioning='goal' needs goal_columns, the state columns holding the goal vector "
                 "(e.g. --policy.goal_columns='[goal.x, goal.y]')"
             )
+        _check_command_count("num_commands", self.num_commands)
 
     def conditioning_type(self) -> Literal["command", "goal", "none"]:
         return self.conditioning
@@ -321,6 +349,16 @@ class CommandInputCILConfig(CILConfig):
     @property
     def goal_column_names(self) -> tuple[str, ...]:
         return tuple(self.goal_columns) if self.conditioning == "goal" else ()
+
+
+def _check_command_count(name: str, value: int) -> None:
+    """Datasets, processors, balancing and the simulator all speak the contract's 4 commands."""
+    if value != NUM_COMMANDS:
+        raise ValueError(
+            f"{name} must be {NUM_COMMANDS}, one per command of the dataset contract "
+            f"({', '.join(f'{i} {n}' for i, n in enumerate(COMMAND_NAMES))}); got {value}. "
+            "Map other command sets onto these when recording or converting."
+        )
 
 
 def _flat_names(names: Any) -> list[str]:

@@ -14,7 +14,15 @@ import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
-from lerobot_cil.contract import ACTION_KEY, NUM_COMMANDS, STATE_KEY, STEERING_COLUMN, THROTTLE_COLUMN
+from lerobot_cil.contract import (
+    ACTION_KEY,
+    NUM_COMMANDS,
+    SIDE_CAMERA_YAW_SIGN,
+    STATE_KEY,
+    STEERING_COLUMN,
+    THROTTLE_COLUMN,
+    image_key,
+)
 from lerobot_cil.policies.augmentation import PhotometricAugmentation
 from lerobot_cil.policies.configuration_cil import (
     BranchedCILConfig,
@@ -131,6 +139,18 @@ def command_balancing_weights(commands: Tensor, num_commands: int) -> Tensor:
     return 1.0 / (present * counts[commands])
 
 
+def _speed_stats(config: CILConfig, dataset_stats: dict | None) -> tuple[float, float] | None:
+    """(mean, std) of the speed column in the dataset's state statistics, if there are any."""
+    if not dataset_stats or STATE_KEY not in dataset_stats:
+        return None
+    if config.speed_column not in (config.state_names or []):
+        return None
+    i = config.state_index(config.speed_column)
+    mean = float(torch.as_tensor(dataset_stats[STATE_KEY]["mean"]).flatten()[i])
+    std = float(torch.as_tensor(dataset_stats[STATE_KEY]["std"]).flatten()[i])
+    return mean, std
+
+
 class CILPolicy(PreTrainedPolicy):
     """What both CIL architectures share: inputs by name, loss, augmentation, safe inference."""
 
@@ -151,13 +171,31 @@ class CILPolicy(PreTrainedPolicy):
             "action_loss_weights", torch.tensor(weights, dtype=torch.float32), persistent=False
         )
         # Speed statistics, for the post-processing that reasons in m/s (the input is normalized).
-        mean, std = 0.0, 1.0
-        if dataset_stats and STATE_KEY in dataset_stats and config.speed_column in (config.state_names or []):
-            i = config.state_index(config.speed_column)
-            mean = float(torch.as_tensor(dataset_stats[STATE_KEY]["mean"]).flatten()[i])
-            std = float(torch.as_tensor(dataset_stats[STATE_KEY]["std"]).flatten()[i])
+        # Saved with the weights, for inference without a dataset; a dataset's own win (below).
+        self._dataset_speed_stats = _speed_stats(config, dataset_stats)
+        mean, std = self._dataset_speed_stats or (0.0, 1.0)
         self.register_buffer("speed_mean", torch.tensor(mean, dtype=torch.float32))
         self.register_buffer("speed_std", torch.tensor(std, dtype=torch.float32))
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):  # type: ignore[override]
+        """A checkpoint, with a dataset given (lerobot-train's `--policy.path`): fine-tuning.
+
+        The weights come from the checkpoint; the speed statistics come from the dataset, which the
+        preprocessor normalizes with. lerobot-train would load the checkpoint's processors and
+        replace only their normalization stats, keeping the old state columns and camera shapes;
+        CIL processors hold nothing learned, so clearing `pretrained_path` here (after the weights
+        are loaded, before lerobot-train builds the processors) makes it build them afresh from
+        the config, which `set_dataset_feature_metadata` updated from the new dataset.
+        """
+        policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        if policy._dataset_speed_stats is not None:
+            mean, std = policy._dataset_speed_stats
+            policy.speed_mean.fill_(mean)
+            policy.speed_std.fill_(std)
+        if kwargs.get("dataset_meta") is not None:
+            policy.config.pretrained_path = None
+        return policy
 
     # --- architecture hooks --------------------------------------------------------------------
 
@@ -274,21 +312,22 @@ class CILPolicy(PreTrainedPolicy):
         """The centre frames, with a share replaced by side-camera frames and a corrected steering."""
         images = self._center_images(batch)
         target = batch[ACTION_KEY].reshape(images.shape[0], -1).float()
-        side_keys = [k for k in self.config.side_camera_keys if k in batch]
+        # By name, not position: the sign of each camera's correction comes from which way it looks.
+        sides = [(image_key(c), SIDE_CAMERA_YAW_SIGN[c]) for c in self.config.side_cameras]
+        sides = [(key, sign) for key, sign in sides if key in batch]
         p = self.config.side_camera_probability
-        if not self.training or len(side_keys) != 2 or p == 0 or self.steering_index is None:
+        if not self.training or not sides or p == 0 or self.steering_index is None:
             return images, target
         n = images.shape[0]
         use_side = torch.rand(n, device=images.device) < p
-        which = torch.randint(0, 2, (n,), device=images.device)  # 0: first (left), 1: second (right)
-        left = use_side & (which == 0)
-        right = use_side & (which == 1)
-        mask = (1, 1, 1)
-        images = torch.where(left.view(-1, *mask), batch[side_keys[0]], images)
-        images = torch.where(right.view(-1, *mask), batch[side_keys[1]], images)
+        which = torch.randint(0, len(sides), (n,), device=images.device)
         correction = self.config.side_camera_steering_gain * math.radians(self.config.side_camera_angle_deg)
-        # The left camera sees the road as if the car had turned left: the label steers back right.
-        shift = correction * (left.float() - right.float())
+        shift = torch.zeros(n, device=images.device)
+        for i, (key, sign) in enumerate(sides):
+            chosen = use_side & (which == i)
+            images = torch.where(chosen.view(-1, 1, 1, 1), batch[key], images)
+            # A camera turned left sees the road as if the car had turned left: steer back right.
+            shift = shift + sign * correction * chosen.float()
         target = target.clone()
         s = self.steering_index
         target[:, s] = (target[:, s] + shift).clamp(-1.0, 1.0)
