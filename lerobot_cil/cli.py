@@ -45,6 +45,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.sim.throughput",
         "measure the simulator's steps/s (render, physics, expert)",
     ),
+    "drive-report": (
+        "lerobot_cil.drive_report",
+        "the paper's truck report of a recorded drive: time, distance, interventions, missed turns",
+    ),
     "fake-autopilot": (
         "lerobot_cil.truck.fake_autopilot",
         "a simulated ArduPilot Rover on MAVLink/UDP, for the truck without a truck",

@@ -13,6 +13,11 @@ NUM_COMMANDS: Final = len(COMMAND_NAMES)
 # Columns of `observation.state`.
 SPEED_COLUMN: Final = "speed.vel"  # forward speed, m/s
 COMMAND_COLUMN: Final = "command.pos"  # command index, see COMMAND_NAMES
+# Heading in degrees [0, 360), compass convention: clockwise from north, so a right turn increases
+# it (the autopilot's ATTITUDE yaw / VFR_HUD heading; the simulator converts to the same).
+HEADING_COLUMN: Final = "heading.pos"
+# 1 on frames where a person, not the policy, drove (a takeover); 0 where the policy drove.
+INTERVENTION_COLUMN: Final = "intervention"
 
 # Columns of `action`, both in [-1, 1].
 STEERING_COLUMN: Final = "steering.pos"  # -1 full left ... +1 full right

@@ -18,6 +18,7 @@ pytest.importorskip(
 )
 
 from lerobot_cil.contract import CAMERA_NAMES
+from lerobot_cil.drive_report import report
 from lerobot_cil.truck.fake_autopilot import FakeRover
 from lerobot_cil.truck.frame_server import FrameServer, pattern_source
 from lerobot_cil.truck.pwm import ChannelCalibration
@@ -127,14 +128,14 @@ def recorded(truck, tmp_path_factory):
     return root, rover.received[start:]
 
 
-def test_lerobot_record_stores_the_driver_and_labels_the_noise(recorded):
+def test_lerobot_record_stores_the_driver_and_labels_the_noise(recorded, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root, overrides = recorded
     ds = LeRobotDataset("local/truck_drive", root=root)
     assert ds.meta.robot_type == "traxxas"
     state_names = ds.meta.features["observation.state"]["names"]
-    assert state_names == ["speed.vel", "command.pos", "steering_noise.pos", "takeover.pos"]
+    assert state_names == ["speed.vel", "command.pos", "steering_noise.pos", "takeover.pos", "heading.pos"]
     assert ds.meta.features["action"]["names"] == ["steering.pos", "throttle.pos"]
     assert {f"observation.images.{n}" for n in CAMERA_NAMES} <= set(ds.meta.features)
     assert 20 <= ds.num_frames <= 31
@@ -143,7 +144,7 @@ def test_lerobot_record_stores_the_driver_and_labels_the_noise(recorded):
 
     table = ds.hf_dataset.with_format("numpy")
     state, action = np.stack(table["observation.state"]), np.stack(table["action"])
-    speed, command, noise, takeover = state.T
+    speed, command, noise, takeover, heading = state.T
     assert np.all(command == 1.0) and np.all(takeover == 0.0)  # switch low -> left; no takeover
     assert speed[-1] > 0.5  # the simulated truck moved under the driver's throttle (0.2)
     # The dataset holds the driver's sticks: inside the stick's range, and throttle as held.
@@ -164,6 +165,11 @@ def test_lerobot_record_stores_the_driver_and_labels_the_noise(recorded):
         abs(cal.to_pwm(float(a + n)) - cal.to_pwm(float(a))) > 20
         for a, n in zip(action[noisy, 0], noise[noisy], strict=True)
     )
+    # The truck's drive report reads the heading and takeovers the robot recorded.
+    result = report(root, tmp_path / "report")
+    assert result["heading_column"] == "heading.pos" and result["intervention_column"] == "takeover.pos"
+    assert result["overall"]["commands"]["left"] == 1 and result["overall"]["interventions"] == 0
+    assert result["overall"]["distance_m"] > 0.1 and len(np.unique(heading)) > 1  # it weaved
 
 
 def test_lerobot_teleoperate_relays_the_sticks(truck):

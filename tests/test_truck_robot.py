@@ -501,6 +501,13 @@ def test_observation_speed_and_command(rover, robot):
     assert wait_until(lambda: robot.get_observation()["command.pos"] == 0.0, 1.0)  # follow switch
 
 
+def test_heading_from_the_autopilots_attitude_turns_right_when_steering_right(rover, robot):
+    start = robot.get_observation()["heading.pos"]
+    drive_for(robot, 1.2, {"steering.pos": 0.8, "throttle.pos": 0.4})
+    # Compass convention: clockwise, so a right turn increases it (mod 360).
+    assert wait_until(lambda: 20.0 < (robot.get_observation()["heading.pos"] - start) % 360 < 180.0, 1.0)
+
+
 def test_speed_from_the_wheel_encoder_indoors_and_a_warning_when_speed_stays_0(caplog):
     wheel = {"RC_OVERRIDE_TIME": 60, "WENC_TYPE": 1, "MAV3_EXTRA1": 10}
     with FakeRover(params=wheel, radio=RADIO, gps=False, heartbeat_s=0.2) as rover:

@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from lerobot_cil.contract import COMMAND_COLUMN, COMMAND_NAMES, SPEED_COLUMN
+from lerobot_cil.contract import COMMAND_COLUMN, COMMAND_NAMES, HEADING_COLUMN, SPEED_COLUMN
 from lerobot_cil.sim.tasks import TASKS, longest_route, task_route, task_traffic
 from lerobot_cil.sim.town import make_town
 from lerobot_cil.sim.weather import weather, weather_names
@@ -130,6 +130,7 @@ class CilTownEnv(gym.Env):
             "is_success": bool(result.success),
             "command": COMMAND_NAMES[self.sim.command],
             "distance_to_goal": self.sim.distance_to_goal(),
+            "heading": float(self.sim.state((HEADING_COLUMN,))[0]),  # compass degrees, as the truck's
             "off_map": bool(result.off_map),
             **result.infractions.as_dict(),
             **{f"{name}_onset": bool(v) for name, v in result.onsets.items()},

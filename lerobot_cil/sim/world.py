@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lerobot_cil.contract import COMMAND_COLUMN, SPEED_COLUMN
+from lerobot_cil.contract import COMMAND_COLUMN, HEADING_COLUMN, SPEED_COLUMN
 from lerobot_cil.sim.collisions import BodyCollider
 from lerobot_cil.sim.episode_log import EpisodeLog
 from lerobot_cil.sim.infractions import InfractionCounter, Infractions, check
@@ -32,7 +32,12 @@ TIMEOUT_SPEED = 10.0 / 3.6  # m/s: CoRL2017's timeout is the route length at 10 
 TIMEOUT_MARGIN = 10.0  # ... plus 10 s
 # State columns of the goal-conditional baseline: the goal in the car's frame, metres.
 GOAL_COLUMNS = ("goal.x", "goal.y")
-STATE_COLUMNS = (SPEED_COLUMN, COMMAND_COLUMN, *GOAL_COLUMNS)  # what `Simulation.state` can give
+STATE_COLUMNS = (
+    SPEED_COLUMN,
+    COMMAND_COLUMN,
+    HEADING_COLUMN,
+    *GOAL_COLUMNS,
+)  # what `Simulation.state` can give
 
 
 def timeout_s(route: Route) -> float:
@@ -130,7 +135,12 @@ class Simulation:
     def state(self, names: tuple[str, ...] | list[str]) -> np.ndarray:
         """`observation.state` with the given columns (from STATE_COLUMNS), float32."""
         s = self.ego.state
-        values = {SPEED_COLUMN: s.speed, COMMAND_COLUMN: float(self.command)}
+        values = {
+            SPEED_COLUMN: s.speed,
+            COMMAND_COLUMN: float(self.command),
+            # yaw is counter-clockwise from +x (east); the contract's heading is a compass's.
+            HEADING_COLUMN: (90.0 - math.degrees(s.yaw)) % 360.0,
+        }
         if any(n in GOAL_COLUMNS for n in names):
             values.update(
                 zip(GOAL_COLUMNS, goal_in_car_frame(s.x, s.y, s.yaw, self.goal).tolist(), strict=True)

@@ -28,6 +28,8 @@ source and checked against its SITL (tests/test_truck_sitl.py):
 - Speed: a first-order model driven by the throttle output. VFR_HUD.groundspeed reports it only
   with a GPS (`gps=True`); WHEEL_DISTANCE (WENC_TYPE set) reports the distance it covers, in the
   EXTRA1 stream (MAV3_EXTRA1 at boot, REQUEST_DATA_STREAM after; SET_MESSAGE_INTERVAL refused).
+- Heading: a bicycle model (0.5 m wheelbase, ±0.5 rad at full steering output) turns the yaw
+  that ATTITUDE and VFR_HUD.heading report.
 - Parameters by name (PARAM_REQUEST_READ / PARAM_SET / PARAM_VALUE; an unknown name gets no
   answer). `firmware=(4, 6, 0)` or older uses the pre-4.7 names SYSID_THISMAV / SYSID_MYGCS.
 - Modes via MAV_CMD_DO_SET_MODE / SET_MODE, arming via MAV_CMD_COMPONENT_ARM_DISARM, stream
@@ -84,6 +86,8 @@ FAILSAFE_THROTTLE, FAILSAFE_GCS = 1, 4  # Rover/defines.h failsafe_event bits
 IGNORE_RECEIVER, IGNORE_OVERRIDES, IGNORE_FAILSAFE = 1 << 0, 1 << 1, 1 << 2
 SWITCH_DEBOUNCE_S = 0.2
 RADIO_TIMEOUT_S = 0.5  # Rover/radio.cpp: no valid RC input for this long is a radio failsafe
+WHEELBASE_M = 0.5  # the heading model's truck (a Traxxas Maxx is ~0.35 m; close enough)
+MAX_STEER_RAD = 0.5
 MAVLINK_ID_WHEEL_DISTANCE = 9000  # ArduPilot streams it in EXTRA1 and refuses to set its interval
 
 DEFAULT_PARAMS: dict[str, float] = {
@@ -196,6 +200,7 @@ class FakeRover:
         self.mute = False  # ...or a broken wire from it: it hears, but nothing it sends arrives
         self.speed = 0.0
         self.distance = 0.0  # what a wheel encoder would have counted, metres
+        self.yaw = 0.0  # radians, clockwise from north (NED), as ATTITUDE reports it
         self.encoder_wired = True  # False: WENC_TYPE set, but the encoder never counts
         self._updated_at: float | None = None
         self.received: list[ReceivedOverride] = []
@@ -226,6 +231,7 @@ class FakeRover:
             "RC_CHANNELS": 1.0,
             "SERVO_OUTPUT_RAW": 1.0,
             "VFR_HUD": 1.0,
+            "ATTITUDE": 1.0,
             # in the EXTRA1 stream, whose rate is read at boot (a changed parameter waits for
             # a reboot) or set by REQUEST_DATA_STREAM
             "WHEEL_DISTANCE": 1.0 / max(0.1, float(self.params["MAV3_EXTRA1"])),
@@ -391,6 +397,11 @@ class FakeRover:
         target = (self.servo_outputs(now)[2] - 1500) / 500.0 * self.max_speed
         self.speed += min(1.0, dt / self.speed_tau_s) * (target - self.speed)
         self.distance += abs(self.speed) * dt
+        # Heading: a bicycle model, full steering output turning at MAX_STEER_RAD.
+        steer = (self.servo_outputs(now)[0] - 1500) / 500.0 * MAX_STEER_RAD
+        self.yaw = (self.yaw + self.speed * math.tan(steer) / WHEELBASE_M * dt + math.pi) % (
+            2 * math.pi
+        ) - math.pi
 
     def _read_mode_switch(self, now: float) -> None:
         position = mode_switch_position(self._radio_in[int(self.params["MODE_CH"]) - 1])
@@ -633,7 +644,10 @@ class FakeRover:
             mav.servo_output_raw_send((t_ms * 1000) & 0xFFFFFFFF, 0, *self.servo_outputs(now))
         elif name == "VFR_HUD":
             percent = round(abs(self.servo_outputs(now)[2] - 1500) / 5.0)
-            mav.vfr_hud_send(0.0, abs(self.speed) if self.gps else 0.0, 0, percent, 0.0, 0.0)
+            heading = round(math.degrees(self.yaw)) % 360
+            mav.vfr_hud_send(0.0, abs(self.speed) if self.gps else 0.0, heading, percent, 0.0, 0.0)
+        elif name == "ATTITUDE":
+            mav.attitude_send(t_ms, 0.0, 0.0, self.yaw, 0.0, 0.0, 0.0)
         elif name == "GPS_RAW_INT":
             mav.gps_raw_int_send((t_ms * 1000), 3 if self.gps else 0, 0, 0, 0, 65535, 65535, 0, 0, 10)
         elif name == "GLOBAL_POSITION_INT" and self.gps:

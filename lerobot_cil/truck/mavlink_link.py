@@ -40,6 +40,7 @@ MSG_ID = {
     "HEARTBEAT": 0,
     "SYS_STATUS": 1,
     "GPS_RAW_INT": 24,
+    "ATTITUDE": 30,
     "GLOBAL_POSITION_INT": 33,
     "SERVO_OUTPUT_RAW": 36,
     "RC_CHANNELS": 65,
@@ -52,6 +53,7 @@ TELEMETRY_STREAMS = {
     "RC_CHANNELS": 1.0,
     "SERVO_OUTPUT_RAW": 1.0,
     "VFR_HUD": 1.0,
+    "ATTITUDE": 1.0,  # yaw: heading.pos
     "GLOBAL_POSITION_INT": 1.0,
     "SYS_STATUS": 0.2,
     "GPS_RAW_INT": None,

@@ -77,6 +77,9 @@ class VehicleState:
     servo_at: float | None = None
     groundspeed: float | None = None
     speed_at: float | None = None
+    hud_heading: float | None = None  # VFR_HUD.heading, degrees
+    yaw_deg: float | None = None  # ATTITUDE.yaw as a compass heading, degrees [0, 360)
+    attitude_at: float | None = None
     gps_speed: float | None = None
     gps_at: float | None = None
     gps_fix_type: int | None = None
@@ -217,6 +220,14 @@ class Telemetry:
         if math.isfinite(speed):
             s.groundspeed = speed
             s.speed_at = now
+        s.hud_heading = float(msg.heading) % 360.0
+
+    @staticmethod
+    def _on_attitude(s: VehicleState, msg: Any, now: float) -> None:
+        yaw = float(msg.yaw)  # radians, NED: clockwise from north, as a compass
+        if math.isfinite(yaw):
+            s.yaw_deg = math.degrees(yaw) % 360.0
+            s.attitude_at = now
 
     @staticmethod
     def _on_global_position_int(s: VehicleState, msg: Any, now: float) -> None:

@@ -4,7 +4,7 @@ Observation: the cameras, `speed.vel` (wheel encoder or groundspeed, `speed_sour
 `command.pos` from the transmitter's command switch, and, as diagnostics, `steering_noise.pos`
 (steering noise this frame's action gets) and `takeover.pos` (1 while the companion is not
 driving because of the driver or the radio: takeover, engage switch down, transmitter lost,
-mode switch at HOLD). Action: `steering.pos`, `throttle.pos` in [-1, 1], turned into pulses that
+mode switch at HOLD) and `heading.pos` (compass degrees from the autopilot's attitude). Action: `steering.pos`, `throttle.pos` in [-1, 1], turned into pulses that
 the link's I/O thread re-sends at `control_rate_hz`; on every tick `SafetySupervisor` decides
 whether they may be sent (see safety.py for the stops and what ends each).
 """
@@ -22,7 +22,14 @@ from lerobot.cameras import make_cameras_from_configs
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
-from lerobot_cil.contract import COMMAND_COLUMN, FOLLOW, SPEED_COLUMN, STEERING_COLUMN, THROTTLE_COLUMN
+from lerobot_cil.contract import (
+    COMMAND_COLUMN,
+    FOLLOW,
+    HEADING_COLUMN,
+    SPEED_COLUMN,
+    STEERING_COLUMN,
+    THROTTLE_COLUMN,
+)
 from lerobot_cil.noise import TriangularSteeringNoise
 from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
@@ -227,7 +234,7 @@ class TraxxasRobot(Robot):
     def _state_ft(self) -> dict[str, type]:
         names = [SPEED_COLUMN, COMMAND_COLUMN]
         if self.config.diagnostics_in_state:
-            names += [NOISE_COLUMN, TAKEOVER_COLUMN]
+            names += [NOISE_COLUMN, TAKEOVER_COLUMN, HEADING_COLUMN]
         return dict.fromkeys(names, float)
 
     @cached_property
@@ -669,6 +676,7 @@ class TraxxasRobot(Robot):
             hands_off = self._engagement.reason is not None
             obs[NOISE_COLUMN] = 0.0 if hands_off else float(self._noise_value)  # noise the truck gets
             obs[TAKEOVER_COLUMN] = 1.0 if hands_off else 0.0
+            obs[HEADING_COLUMN] = self._heading(state, now)
         for name, cam in self.cameras.items():
             try:
                 obs[name] = cam.read_latest(max_age_ms=self.config.camera_max_age_ms)
@@ -705,6 +713,15 @@ class TraxxasRobot(Robot):
         if self._fresh(state.gps_at, now):
             return float(state.gps_speed)
         self._warn_once("hud", "no VFR_HUD or GLOBAL_POSITION_INT from the autopilot: speed.vel reads 0")
+        return 0.0
+
+    def _heading(self, state: VehicleState, now: float) -> float:
+        """Compass heading in degrees: ATTITUDE's yaw, else VFR_HUD's heading (lerobot-cil drive-report)."""
+        if self._fresh(state.attitude_at, now) and state.yaw_deg is not None:
+            return state.yaw_deg
+        if self._fresh(state.speed_at, now) and state.hud_heading is not None:
+            return state.hud_heading
+        self._warn_once("heading", "no ATTITUDE or VFR_HUD from the autopilot: heading.pos reads 0")
         return 0.0
 
     @staticmethod

@@ -1,0 +1,381 @@
+"""`lerobot-cil drive-report`: the paper's truck evaluation, read from a recorded drive.
+
+Codevilla et al. report for the truck, per route: time, distance, missed turns and interventions.
+This reads a LeRobot dataset recorded while driving (`lerobot-rollout`, `lerobot-record`, or a
+simulator rollout in the contract's schema) and writes, per episode and overall, `report.md`,
+`report.json` and one plot per episode (speed, steering, command and interventions over time).
+
+Per frame, from `observation.state`: `speed.vel` (m/s) and `command.pos` (required),
+`heading.pos` (compass degrees, for missed turns) and `intervention` (1 where a person drove; the
+truck's `takeover.pos` means the same and is used when `intervention` is absent; with neither,
+every frame counts as autonomous and the report says so).
+
+- distance: the speed integrated over the frames (|speed| / fps);
+- an intervention: a run of intervention frames (its first frame is the one counted);
+- a command given: a run of frames with the same non-`follow` command;
+- a missed turn: a `left`/`right` command during which the heading never turned that way by
+  `--turn_deg` (45) from where it was when the command was given; a command still held when the
+  episode ends is judged on the frames it had.
+"""
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lerobot_cil.contract import (
+    ACTION_KEY,
+    COMMAND_COLUMN,
+    COMMAND_NAMES,
+    FOLLOW,
+    HEADING_COLUMN,
+    INTERVENTION_COLUMN,
+    LEFT,
+    RIGHT,
+    SPEED_COLUMN,
+    STATE_KEY,
+    STEERING_COLUMN,
+    THROTTLE_COLUMN,
+)
+
+TAKEOVER_COLUMN = "takeover.pos"  # the truck's name for an intervention (truck/traxxas.py)
+TURN_DEG = 45.0
+
+
+@dataclass
+class Drive:
+    """One episode's per-frame columns; `heading` and `intervention` may be unknown (None)."""
+
+    episode: int
+    fps: float
+    speed: np.ndarray
+    command: np.ndarray
+    heading: np.ndarray | None
+    intervention: np.ndarray | None
+    steering: np.ndarray | None = None
+    throttle: np.ndarray | None = None
+
+    @property
+    def time(self) -> np.ndarray:
+        return np.arange(len(self.speed)) / self.fps
+
+
+@dataclass
+class Turn:
+    episode: int
+    command: str
+    start_s: float
+    end_s: float
+    heading_change_deg: float | None  # the largest change the commanded way; None: no heading
+    missed: bool | None
+    intervened: bool  # a person drove during the command
+
+
+@dataclass
+class Summary:
+    episodes: int = 0
+    duration_s: float = 0.0
+    distance_m: float = 0.0
+    autonomous_s: float = 0.0
+    autonomous_m: float = 0.0
+    interventions: int = 0
+    interventions_per_km: float | None = None
+    interventions_per_min: float | None = None
+    commands: dict[str, int] = field(default_factory=lambda: {n: 0 for n in COMMAND_NAMES[1:]})
+    turns: int = 0
+    missed_turns: int | None = 0
+
+    def add(self, other: "Summary") -> None:
+        self.episodes += other.episodes
+        for name in ("duration_s", "distance_m", "autonomous_s", "autonomous_m", "interventions", "turns"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        for name, count in other.commands.items():
+            self.commands[name] += count
+        self.missed_turns = (
+            None
+            if self.missed_turns is None or other.missed_turns is None
+            else self.missed_turns + other.missed_turns
+        )
+        self.rates()
+
+    def rates(self) -> None:
+        km, minutes = self.distance_m / 1000.0, self.duration_s / 60.0
+        self.interventions_per_km = self.interventions / km if km > 0 else None
+        self.interventions_per_min = self.interventions / minutes if minutes > 0 else None
+
+
+def runs(values: np.ndarray) -> list[tuple[int, int, float]]:
+    """(start, end exclusive, value) of each run of equal values."""
+    if len(values) == 0:
+        return []
+    edges = np.flatnonzero(np.diff(values) != 0) + 1
+    starts = np.concatenate([[0], edges])
+    ends = np.concatenate([edges, [len(values)]])
+    return [(int(s), int(e), float(values[s])) for s, e in zip(starts, ends, strict=True)]
+
+
+def heading_change(heading: np.ndarray) -> np.ndarray:
+    """Degrees turned since the first frame, unwrapped (clockwise, i.e. right, positive)."""
+    step = (np.diff(heading) + 180.0) % 360.0 - 180.0
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
+def turns_of(drive: Drive, turn_deg: float = TURN_DEG) -> list[Turn]:
+    turns = []
+    for start, end, value in runs(drive.command):
+        if int(value) not in (LEFT, RIGHT):
+            continue
+        sign = 1.0 if int(value) == RIGHT else -1.0
+        change, missed = None, None
+        if drive.heading is not None:
+            change = float(np.max(sign * heading_change(drive.heading[start:end])))
+            missed = change < turn_deg
+        intervened = drive.intervention is not None and bool(drive.intervention[start:end].any())
+        turns.append(
+            Turn(
+                drive.episode,
+                COMMAND_NAMES[int(value)],
+                start / drive.fps,
+                end / drive.fps,
+                change,
+                missed,
+                intervened,
+            )
+        )
+    return turns
+
+
+def summarize(drive: Drive, turns: list[Turn]) -> Summary:
+    dt = 1.0 / drive.fps
+    metres = np.abs(drive.speed) * dt
+    human = drive.intervention if drive.intervention is not None else np.zeros(len(drive.speed), bool)
+    summary = Summary(
+        episodes=1,
+        duration_s=len(drive.speed) * dt,
+        distance_m=float(metres.sum()),
+        autonomous_s=float((~human).sum() * dt),
+        autonomous_m=float(metres[~human].sum()),
+        interventions=sum(1 for _, _, v in runs(human.astype(float)) if v > 0),
+        turns=len(turns),
+        missed_turns=None if drive.heading is None else sum(bool(t.missed) for t in turns),
+    )
+    for _, _, value in runs(drive.command):
+        if int(value) != FOLLOW:
+            summary.commands[COMMAND_NAMES[int(value)]] += 1
+    summary.rates()
+    return summary
+
+
+# ------------------------------------------------------------------------------ reading a dataset
+
+
+def read_drives(root: Path) -> tuple[list[Drive], dict[str, Any]]:
+    """The episodes of the dataset at `root`, and notes on what it lacked."""
+    import pyarrow.parquet as pq
+
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        raise FileNotFoundError(f"no LeRobot dataset at {root} ({info_path} is missing)")
+    info = json.loads(info_path.read_text())
+    features = info.get("features", {})
+    names = _names(features.get(STATE_KEY))
+    missing = [c for c in (SPEED_COLUMN, COMMAND_COLUMN) if c not in names]
+    if missing:
+        raise ValueError(
+            f"{root}: '{STATE_KEY}' has the columns {names or 'none'}, but the drive report needs {missing} "
+            f"(the contract: [{SPEED_COLUMN!r}, {COMMAND_COLUMN!r}, ...])"
+        )
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{root} has no frames (no parquet files under {root / 'data'})")
+    columns = ["episode_index", "frame_index", STATE_KEY]
+    actions = _names(features.get(ACTION_KEY))
+    if actions:
+        columns.append(ACTION_KEY)
+    table = pq.ParquetDataset(files).read(columns=columns).to_pydict()
+    episode = np.asarray(table["episode_index"])
+    order = np.lexsort((np.asarray(table["frame_index"]), episode))
+    state = np.asarray(table[STATE_KEY], dtype=np.float64)[order]
+    action = np.asarray(table[ACTION_KEY], dtype=np.float64)[order] if actions else None
+    episode = episode[order]
+    intervention_column = next((c for c in (INTERVENTION_COLUMN, TAKEOVER_COLUMN) if c in names), None)
+    notes = {
+        "heading_column": HEADING_COLUMN if HEADING_COLUMN in names else None,
+        "intervention_column": intervention_column,
+    }
+
+    def column(values: np.ndarray, all_names: list[str], name: str) -> np.ndarray | None:
+        return values[:, all_names.index(name)] if name in all_names else None
+
+    drives = []
+    for e in np.unique(episode):
+        rows = episode == e
+        s = state[rows]
+        human = column(s, names, intervention_column) if intervention_column else None
+        drives.append(
+            Drive(
+                episode=int(e),
+                fps=float(info["fps"]),
+                speed=s[:, names.index(SPEED_COLUMN)],
+                command=np.round(s[:, names.index(COMMAND_COLUMN)]),
+                heading=column(s, names, HEADING_COLUMN),
+                intervention=None if human is None else human > 0.5,
+                steering=None if action is None else column(action[rows], actions, STEERING_COLUMN),
+                throttle=None if action is None else column(action[rows], actions, THROTTLE_COLUMN),
+            )
+        )
+    return drives, notes
+
+
+def _names(feature: dict | None) -> list[str]:
+    names = (feature or {}).get("names") or []
+    if isinstance(names, dict):  # older layouts: a dict holding one list
+        names = next(iter(names.values()), [])
+    return [str(n) for n in names]
+
+
+# ------------------------------------------------------------------------------ writing the report
+
+
+def report(root: Path, output: Path, turn_deg: float = TURN_DEG) -> dict[str, Any]:
+    drives, notes = read_drives(root)
+    output.mkdir(parents=True, exist_ok=True)
+    episodes, turns, total = [], [], Summary()
+    for drive in drives:
+        drive_turns = turns_of(drive, turn_deg)
+        summary = summarize(drive, drive_turns)
+        total.add(summary)
+        plot = output / f"episode_{drive.episode:03d}.png"
+        plot_drive(drive, drive_turns, plot)
+        episodes.append({"episode": drive.episode, **asdict(summary), "plot": plot.name})
+        turns += drive_turns
+    result = {
+        "dataset": str(root),
+        "turn_deg": turn_deg,
+        **notes,
+        "overall": asdict(total),
+        "episodes": episodes,
+        "turn_commands": [asdict(t) for t in turns],
+    }
+    (output / "report.json").write_text(json.dumps(result, indent=2))
+    (output / "report.md").write_text(markdown(result))
+    return result
+
+
+def markdown(result: dict[str, Any]) -> str:
+    def fmt(value: float | None, digits: int = 2) -> str:
+        return "n/a" if value is None else f"{value + 0.0:.{digits}f}"  # + 0.0: no "-0"
+
+    def row(label: str, s: dict[str, Any]) -> str:
+        commands = ", ".join(f"{n} {c}" for n, c in s["commands"].items())
+        missed = "n/a" if s["missed_turns"] is None else f"{s['missed_turns']} of {s['turns']}"
+        return (
+            f"| {label} | {s['duration_s']:.1f} | {s['distance_m']:.1f} | {s['autonomous_s']:.1f} | "
+            f"{s['autonomous_m']:.1f} | {s['interventions']} | {fmt(s['interventions_per_km'])} | "
+            f"{fmt(s['interventions_per_min'])} | {commands} | {missed} |"
+        )
+
+    lines = [f"# Drive report: {result['dataset']}", ""]
+    if result["intervention_column"] is None:
+        lines += [
+            "The dataset has no `intervention` (or `takeover.pos`) column: every frame counts as autonomous.",
+            "",
+        ]
+    else:
+        lines += [f"Interventions from the state column `{result['intervention_column']}`.", ""]
+    if result["heading_column"] is None:
+        lines += ["The dataset has no `heading.pos` column: missed turns cannot be told (n/a).", ""]
+    lines += [
+        f"A missed turn: a left/right command during which the heading never turned that way by "
+        f"{result['turn_deg']:g} degrees.",
+        "",
+        "| episode | time (s) | distance (m) | autonomous (s) | autonomous (m) | interventions | per km "
+        "| per min | commands given | missed turns |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    lines += [row(str(e["episode"]), e) for e in result["episodes"]]
+    lines += [row("**all**", result["overall"]), ""]
+    if result["turn_commands"]:
+        lines += ["| episode | command | from (s) | to (s) | turned (deg) | missed | intervention |"]
+        lines += ["|---:|---|---:|---:|---:|---|---|"]
+        for t in result["turn_commands"]:
+            missed = "n/a" if t["missed"] is None else ("**missed**" if t["missed"] else "no")
+            lines.append(
+                f"| {t['episode']} | {t['command']} | {t['start_s']:.1f} | {t['end_s']:.1f} | "
+                f"{fmt(t['heading_change_deg'], 0)} | {missed} | {'yes' if t['intervened'] else 'no'} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_drive(drive: Drive, turns: list[Turn], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = drive.time
+    fig, axes = plt.subplots(3, 1, figsize=(10, 6), sharex=True)
+    axes[0].plot(t, drive.speed, color="tab:blue")
+    axes[0].set_ylabel("speed (m/s)")
+    if drive.steering is not None:
+        axes[1].plot(t, drive.steering, color="tab:green", label="steering")
+    if drive.throttle is not None:
+        axes[1].plot(t, drive.throttle, color="tab:orange", label="throttle", alpha=0.7)
+    axes[1].set_ylim(-1.05, 1.05)
+    axes[1].set_ylabel("action")
+    axes[1].legend(loc="upper right", fontsize=8)
+    axes[2].step(t, drive.command, where="post", color="black")
+    axes[2].set_yticks(range(len(COMMAND_NAMES)), COMMAND_NAMES)
+    axes[2].set_ylabel("command")
+    for turn in turns:
+        if turn.missed:
+            axes[2].axvspan(turn.start_s, turn.end_s, color="red", alpha=0.2)
+    if drive.intervention is not None:
+        for start, end, value in runs(drive.intervention.astype(float)):
+            if value > 0:
+                for ax in axes:
+                    ax.axvspan(start / drive.fps, end / drive.fps, color="grey", alpha=0.3, lw=0)
+    axes[2].set_xlabel("time (s); grey: intervention, red: missed turn")
+    axes[0].set_title(f"episode {drive.episode}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="lerobot-cil drive-report", description=__doc__.split("\n")[0])
+    parser.add_argument(
+        "--dataset.root", dest="root", required=True, help="the recorded drive (LeRobot dataset)"
+    )
+    parser.add_argument(
+        "--dataset.repo_id", dest="repo_id", default=None, help="(not needed: read from root)"
+    )
+    parser.add_argument("--output", default="outputs/drive_report", help="report folder")
+    parser.add_argument("--turn_deg", type=float, default=TURN_DEG, help="heading change that makes a turn")
+    args = parser.parse_args(argv)
+    if not 0 < args.turn_deg < 360:
+        parser.error(f"--turn_deg must be in (0, 360), got {args.turn_deg}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    root = Path(args.root)
+    output = Path(args.output)
+    try:
+        result = report(root, output, args.turn_deg)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"lerobot-cil drive-report: {e}", file=sys.stderr)
+        return 1
+    print(markdown(result))
+    print(f"report: {output / 'report.md'}  json: {output / 'report.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
