@@ -4,9 +4,15 @@ from typing import Any
 
 import torch
 
-# Faster to fit on tiny data than the paper's defaults, same network.
+# Faster to fit on tiny data than the paper's defaults, same network. Eager: compiling would
+# cost more than these short fits take (tests/test_training_speed.py covers the compiled step).
 FAST_FIT = dict(
-    optimizer_lr=1e-3, conv_dropout=0.0, fc_dropout=0.1, branch_dropout=0.0, use_augmentation=False
+    optimizer_lr=1e-3,
+    conv_dropout=0.0,
+    fc_dropout=0.1,
+    branch_dropout=0.0,
+    use_augmentation=False,
+    compile_model=False,
 )
 
 

@@ -242,7 +242,10 @@ def test_salt_and_pepper_fraction() -> None:
     assert torch.all((out == 0.5) | (out == 0) | (out == 1))
     assert torch.all(salt + pepper <= 0.2 + 0.01)
     assert 0.07 < (salt + pepper).mean() < 0.13  # fraction ~ U[0, 0.2], mean 0.1
-    torch.testing.assert_close(salt, pepper, atol=0.015, rtol=0)  # half salt, half pepper
+    # Half salt, half pepper. Per image each share is binomial over 4096 pixels (the difference has
+    # a std of about 0.007 at the largest fraction), so the per-image bound is ~4 std; pooled, ~0.002.
+    torch.testing.assert_close(salt, pepper, atol=0.03, rtol=0)
+    assert abs(float(salt.mean() - pepper.mean())) < 0.006
     # The per-image fraction varies, i.e. it is sampled per image.
     assert (salt + pepper).std() > 0.02
 

@@ -44,6 +44,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from lerobot_cil.contract import CAMERA_NAMES, STATE_KEY
+from lerobot_cil.policies.precision import cpu_model_and_flags
 
 logger = logging.getLogger(__name__)
 
@@ -184,24 +185,8 @@ def parse_args(argv: Sequence[str] | None = None) -> ThroughputOptions:
 # --- machine ---------------------------------------------------------------------------------------
 
 
-def _cpuinfo() -> tuple[str, set[str]]:
-    """The CPU model name and feature flags from /proc/cpuinfo (what is known where there is none)."""
-    model, flags = "", set()
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        text = ""
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "model name" and not model:
-            model = value.strip()
-        elif key.strip() == "flags" and not flags:
-            flags = set(value.split())
-    return model or platform.processor() or "unknown", flags
-
-
 def machine_facts(device: torch.device) -> dict[str, Any]:
-    model, flags = _cpuinfo()
+    model, flags = cpu_model_and_flags()
     facts: dict[str, Any] = {
         "python": platform.python_version(),
         "torch": torch.__version__,

@@ -178,51 +178,55 @@ class PhotometricAugmentation(torch.nn.Module):
 
         # Autocast would run the convolution in low precision; all arithmetic here is float32 on purpose.
         with torch.autocast(device_type=images.device.type, enabled=False):
-            x = images.float()
+            # A copy: the transforms below write into it image by image.
+            x = images.to(torch.float32, copy=True)
             if is_uint8:
-                x = x / 255.0
-            x = self._augment(x, generator)
+                x.div_(255.0)
+            self._augment(x, generator)
             if is_uint8:
-                return (x * 255.0).round().clamp(0.0, 255.0).to(torch.uint8)
-            return x.clamp(0.0, 1.0).to(images.dtype)
+                return x.mul_(255.0).round_().clamp_(0.0, 255.0).to(torch.uint8)
+            return x.clamp_(0.0, 1.0).to(images.dtype)
 
-    def _augment(self, x: Tensor, gen: torch.Generator | None) -> Tensor:
+    def _augment(self, x: Tensor, gen: torch.Generator | None) -> None:
+        """Augments `x` in place. Each transform computes on the images it picked and no others.
+
+        Working on the picked images only (about half of them at the default probabilities), and
+        drawing their magnitudes and noise only for them, halves the work of a training step's
+        augmentation against computing every transform on the whole batch and selecting with
+        torch.where; the images left out stay bit-exact all the same.
+        """
         cfg = self.config
         b, c = x.shape[:2]
-
-        def rand(*shape: int) -> Tensor:
-            return _rand(shape, gen, x.device)
+        dev = x.device
 
         def uniform(low: float, high: float, *shape: int) -> Tensor:
-            return low + (high - low) * rand(*shape)
+            return low + (high - low) * _rand(shape, gen, dev)
 
-        def apply(prob: float, augmented: Tensor, original: Tensor) -> Tensor:
-            # torch.where (not an identity magnitude) so that unselected images stay bit-exact.
-            selected = (rand(b) < prob).view(b, 1, 1, 1)
-            return torch.where(selected, augmented, original)
+        def picked(prob: float) -> Tensor | None:
+            # A transform whose probability is 0 is skipped outright: no compute, no random numbers.
+            if prob <= 0:
+                return None
+            index = torch.nonzero(_rand((b,), gen, dev) < prob).squeeze(1)
+            return index if index.numel() > 0 else None
 
-        # A transform whose probability is 0 is skipped outright: no compute and no random numbers drawn.
-        if cfg.contrast_prob > 0:
-            factor = uniform(1.0 - cfg.contrast_max, 1.0 + cfg.contrast_max, b)
-            x = apply(cfg.contrast_prob, adjust_contrast(x, factor), x)
-        if cfg.brightness_prob > 0:
-            offset = uniform(-cfg.brightness_max, cfg.brightness_max, b)
-            x = apply(cfg.brightness_prob, adjust_brightness(x, offset), x)
-        if cfg.tone_prob > 0:
-            gains = uniform(1.0 - cfg.tone_max, 1.0 + cfg.tone_max, b, c)
-            x = apply(cfg.tone_prob, adjust_tone(x, gains), x)
-        if cfg.blur_prob > 0 and self.blur_kernel_size > 1:
-            sigma = uniform(cfg.blur_sigma_min, cfg.blur_sigma_max, b)
-            x = apply(cfg.blur_prob, gaussian_blur(x, sigma, self.blur_kernel_size), x)
-        if cfg.noise_prob > 0:
-            std = uniform(0.0, cfg.noise_std_max, b).view(b, 1, 1, 1)
-            noise = torch.randn(x.shape, generator=gen, device=x.device, dtype=torch.float32)
-            x = apply(cfg.noise_prob, (x + std * noise).clamp(0.0, 1.0), x)
-        if cfg.salt_pepper_prob > 0:
-            x = apply(cfg.salt_pepper_prob, self._salt_and_pepper(x, gen), x)
-        if cfg.region_dropout_prob > 0 and cfg.region_max_rectangles > 0:
-            x = apply(cfg.region_dropout_prob, self._region_dropout(x, gen), x)
-        return x
+        if (i := picked(cfg.contrast_prob)) is not None:
+            factor = uniform(1.0 - cfg.contrast_max, 1.0 + cfg.contrast_max, len(i))
+            x[i] = adjust_contrast(x[i], factor)
+        if (i := picked(cfg.brightness_prob)) is not None:
+            x[i] = adjust_brightness(x[i], uniform(-cfg.brightness_max, cfg.brightness_max, len(i)))
+        if (i := picked(cfg.tone_prob)) is not None:
+            x[i] = adjust_tone(x[i], uniform(1.0 - cfg.tone_max, 1.0 + cfg.tone_max, len(i), c))
+        if self.blur_kernel_size > 1 and (i := picked(cfg.blur_prob)) is not None:
+            sigma = uniform(cfg.blur_sigma_min, cfg.blur_sigma_max, len(i))
+            x[i] = gaussian_blur(x[i], sigma, self.blur_kernel_size)
+        if (i := picked(cfg.noise_prob)) is not None:
+            std = uniform(0.0, cfg.noise_std_max, len(i)).view(-1, 1, 1, 1)
+            noise = torch.randn((len(i), *x.shape[1:]), generator=gen, device=dev, dtype=torch.float32)
+            x[i] = noise.mul_(std).add_(x[i]).clamp_(0.0, 1.0)
+        if (i := picked(cfg.salt_pepper_prob)) is not None:
+            x[i] = self._salt_and_pepper(x[i], gen)
+        if cfg.region_max_rectangles > 0 and (i := picked(cfg.region_dropout_prob)) is not None:
+            x[i] = self._region_dropout(x[i], gen)
 
     def _salt_and_pepper(self, x: Tensor, gen: torch.Generator | None) -> Tensor:
         b, _, h, w = x.shape

@@ -6,11 +6,13 @@ layer, one FC 256-256 branch per command, a speed-prediction branch, and Adam at
 batches of 120. Every row of the paper's Table 1 that is about the model is an option here.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
+import torch
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
-from lerobot.optim import AdamConfig
+from lerobot.optim import AdamConfig, OptimizerConfig
+from lerobot.optim.optimizers import OptimizerParams
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_cil.contract import (
@@ -27,6 +29,30 @@ from lerobot_cil.contract import (
     image_key,
 )
 from lerobot_cil.policies.augmentation import PhotometricAugmentationConfig
+from lerobot_cil.policies.precision import fast_bfloat16
+
+
+@OptimizerConfig.register_subclass("adam_fused")
+@dataclass
+class FusedAdamConfig(AdamConfig):
+    """Adam with PyTorch's fused kernel: the same update in one pass over the parameters.
+
+    On a CPU the fused step of the paper's 7 M parameters takes about a quarter of the default
+    (for-each) implementation's time. Devices without a fused kernel get the default one.
+    """
+
+    fused: bool = True
+
+    def build(self, params: OptimizerParams) -> torch.optim.Optimizer:
+        kwargs = asdict(self)
+        kwargs.pop("grad_clip_norm")
+        params = list(params)  # may be a generator, and a failed first try would consume it
+        try:
+            return torch.optim.Adam(params, **kwargs)
+        except RuntimeError:  # e.g. "fused=True requires all the params to be ... supported devices"
+            kwargs["fused"] = False
+            return torch.optim.Adam(params, **kwargs)
+
 
 # One conv layer of the image module: (out_channels, kernel_size, stride).
 ConvSpec = tuple[int, int, int]
@@ -111,8 +137,17 @@ class CILConfig(PreTrainedConfig):
     avoid_stopping_throttle: float = 0.5
 
     # Speed: float32 or bfloat16 autocast (lerobot-train reads `dtype` for its mixed precision).
-    dtype: Literal["float32", "bfloat16"] = "float32"
+    # "auto" becomes bfloat16 where the device multiplies it in hardware (CUDA with bf16, a CPU with
+    # AMX or AVX512-BF16) and float32 elsewhere; the saved config records which.
+    dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    # Inference (select_action): "auto" is float32 on a CPU, where batch-1 bfloat16 autocast is
+    # about 1.4x slower (casting the weights costs more than it saves), and `dtype` elsewhere.
+    inference_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     channels_last: bool = True
+    # torch.compile the network's training passes after this many eager ones (inference stays
+    # eager); see lerobot_cil/policies/training_compiler.py. Off on Apple's mps.
+    compile_model: bool = True
+    compile_after_steps: int = 100
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -132,7 +167,14 @@ class CILConfig(PreTrainedConfig):
     push_to_hub: bool = False
 
     def __post_init__(self) -> None:
-        super().__post_init__()
+        super().__post_init__()  # resolves `device` first
+        if self.dtype == "auto":
+            self.dtype = "bfloat16" if fast_bfloat16(self.device) else "float32"
+        if self.compile_after_steps < 0:
+            raise ValueError(f"compile_after_steps must be >= 0, got {self.compile_after_steps}")
+        for name in ("dtype", "inference_dtype"):
+            if getattr(self, name) not in ("auto", "float32", "bfloat16"):
+                raise ValueError(f"{name} must be auto, float32 or bfloat16, got {getattr(self, name)!r}")
         if self.normalization_mapping.get("ACTION", NormalizationMode.IDENTITY) != NormalizationMode.IDENTITY:
             raise ValueError(
                 "CIL policies predict actions in the contract's [-1, 1] range directly; "
@@ -192,8 +234,13 @@ class CILConfig(PreTrainedConfig):
     def goal_column_names(self) -> tuple[str, ...]:
         return ()
 
+    def resolved_inference_dtype(self) -> str:
+        if self.inference_dtype != "auto":
+            return self.inference_dtype
+        return "float32" if torch.device(self.device or "cpu").type == "cpu" else self.dtype
+
     def get_optimizer_preset(self) -> AdamConfig:
-        return AdamConfig(
+        return FusedAdamConfig(
             lr=self.optimizer_lr,
             betas=self.optimizer_betas,
             weight_decay=self.optimizer_weight_decay,

@@ -31,6 +31,7 @@ from lerobot_cil.policies.configuration_cil import (
     ConvSpec,
 )
 from lerobot_cil.policies.processor_cil import COMMAND_KEY, neutralize_non_finite
+from lerobot_cil.policies.training_compiler import TrainingCompiler
 
 
 def fc_stack(in_features: int, sizes: tuple[int, ...], dropout: float) -> nn.Sequential:
@@ -162,6 +163,9 @@ class CILPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config: CILConfig = config
         self.network = CILNetwork(config, self.num_heads(), self.condition_dim())
+        self.training_network: TrainingCompiler | None = None
+        if config.compile_model and torch.device(config.device or "cpu").type != "mps":
+            self.training_network = TrainingCompiler(self.network, config.compile_after_steps)
         self.augment = PhotometricAugmentation(config.augmentation) if config.use_augmentation else None
         action_names = config.action_names or []
         self.steering_index = action_names.index(STEERING_COLUMN) if STEERING_COLUMN in action_names else None
@@ -224,7 +228,7 @@ class CILPolicy(PreTrainedPolicy):
         images, target = self._training_images_and_target(batch)
         if self.augment is not None and self.training:
             images = self.augment(images)
-        actions, predicted_speed = self._run_network(images, batch)
+        actions, predicted_speed = self._run_network(images, batch, self.config.dtype)
         prediction = self.select_heads(actions, batch).float()
         squared = (prediction - target) ** 2
         per_sample = (squared * self.action_loss_weights).sum(dim=1)
@@ -254,14 +258,16 @@ class CILPolicy(PreTrainedPolicy):
         """(B, action_dim) actions in [-1, 1]; non-finite outputs become neutral (0, 0)."""
         self.eval()
         images = self._center_images(batch)
-        actions, predicted_speed = self._run_network(images, batch)
+        actions, predicted_speed = self._run_network(images, batch, self.config.resolved_inference_dtype())
         action = self.select_heads(actions, batch).float()
         action = self._post_process(action, batch, predicted_speed)
         return neutralize_non_finite(action)
 
     # --- pieces ------------------------------------------------------------------------------------
 
-    def _run_network(self, images: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None]:
+    def _run_network(
+        self, images: Tensor, batch: dict[str, Tensor], dtype: str
+    ) -> tuple[Tensor, Tensor | None]:
         if self.config.channels_last:
             # Channels-last activations make the CPU convolutions ~1.4x faster. The weights stay
             # contiguous: channels-last parameters give channels-last optimizer state, which
@@ -271,12 +277,13 @@ class CILPolicy(PreTrainedPolicy):
         speed = self._speed(batch) if self.config.use_speed_input else None
         condition = self.condition_input(batch, state)
         autocast = (
-            torch.autocast(images.device.type, dtype=torch.bfloat16)
-            if self.config.dtype == "bfloat16"
-            else nullcontext()
+            torch.autocast(images.device.type, dtype=torch.bfloat16) if dtype == "bfloat16" else nullcontext()
         )
+        network = self.network
+        if self.training and torch.is_grad_enabled() and self.training_network is not None:
+            network = self.training_network
         with autocast:
-            return self.network(images, speed, condition)
+            return network(images, speed, condition)
 
     def _state(self, batch: dict[str, Tensor]) -> Tensor | None:
         if STATE_KEY not in batch or not self.config.state_names:
@@ -323,9 +330,12 @@ class CILPolicy(PreTrainedPolicy):
         which = torch.randint(0, len(sides), (n,), device=images.device)
         correction = self.config.side_camera_steering_gain * math.radians(self.config.side_camera_angle_deg)
         shift = torch.zeros(n, device=images.device)
+        images = images.clone()
         for i, (key, sign) in enumerate(sides):
             chosen = use_side & (which == i)
-            images = torch.where(chosen.view(-1, 1, 1, 1), batch[key], images)
+            # Copying only the chosen frames costs a quarter of a whole-batch torch.where each.
+            index = torch.nonzero(chosen).squeeze(1)
+            images[index] = batch[key][index]
             # A camera turned left sees the road as if the car had turned left: steer back right.
             shift = shift + sign * correction * chosen.float()
         target = target.clone()

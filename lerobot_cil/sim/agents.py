@@ -32,9 +32,9 @@ class ExpertAgent:
 class PolicyAgent:
     """A LeRobot pretrained_model directory driving from its camera and its state columns.
 
-    `dtype`: inference precision; float32 by default, because at batch 1 on a CPU bfloat16
-    autocast measured slower here (87 vs 15 ms per call), and the weights are float32 either way.
-    None keeps the checkpoint's own setting."""
+    `dtype`: inference precision (the policy's `inference_dtype`); float32 by default, because at
+    batch 1 on a CPU bfloat16 autocast measured slower here, and the weights are float32 either
+    way. None keeps the checkpoint's own setting."""
 
     def __init__(self, path: str, device: str = "cpu", dtype: str | None = "float32"):
         import torch
@@ -44,7 +44,7 @@ class PolicyAgent:
         config = PreTrainedConfig.from_pretrained(path)
         config.device = device
         if dtype is not None:
-            config.dtype = dtype
+            config.inference_dtype = dtype
         self.name = str(path)
         self.policy = get_policy_class(config.type).from_pretrained(path, config=config)
         self.policy.eval()
