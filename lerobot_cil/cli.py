@@ -21,6 +21,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.benchmarks.throughput",
         "measure training samples/s, inference latency, data loading",
     ),
+    "export": (
+        "lerobot_cil.deploy.export",
+        "a trained policy as an ONNX model for onnxruntime, parity-checked against torch",
+    ),
     "convert-corl2017": (
         "lerobot_cil.convert.corl2017",
         "convert the CARLA CoRL2017 HDF5 files into a CIL dataset",

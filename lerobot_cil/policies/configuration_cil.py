@@ -109,6 +109,15 @@ class CILConfig(PreTrainedConfig):
     dtype: Literal["float32", "bfloat16"] = "float32"
     channels_last: bool = True
 
+    # What computes `select_action` (lerobot-rollout, lerobot-eval, the benchmark): "torch", or
+    # "onnxruntime" running the ONNX graph of the whole inference path after the preprocessor,
+    # post-processing included, always in float32. With `onnx_path` (a `lerobot-cil export`
+    # output folder or its model.onnx) that file is used, after checking that it was exported
+    # from these weights and settings; without, the graph is exported from the loaded weights
+    # when the policy loads (a few seconds, parity-checked, nothing written to disk).
+    inference_backend: Literal["torch", "onnxruntime"] = "torch"
+    onnx_path: str | None = None
+
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
@@ -147,6 +156,15 @@ class CILConfig(PreTrainedConfig):
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
         if self.brake_threshold < 0:
             raise ValueError(f"brake_threshold must be >= 0, got {self.brake_threshold}")
+        if self.inference_backend not in ("torch", "onnxruntime"):
+            raise ValueError(
+                f"inference_backend must be 'torch' or 'onnxruntime', got {self.inference_backend!r}"
+            )
+        if self.onnx_path is not None and self.inference_backend != "onnxruntime":
+            # A model file that would silently go unused is most likely a forgotten flag.
+            raise ValueError(
+                f"onnx_path={self.onnx_path!r} is only read with --policy.inference_backend=onnxruntime"
+            )
 
     # --- what LeRobot asks of a policy config -------------------------------------------------
 

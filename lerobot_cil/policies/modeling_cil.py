@@ -8,6 +8,7 @@ from the image features as an auxiliary task.
 
 import math
 from contextlib import nullcontext
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -23,6 +24,9 @@ from lerobot_cil.policies.configuration_cil import (
     ConvSpec,
 )
 from lerobot_cil.policies.processor_cil import COMMAND_KEY, neutralize_non_finite
+
+if TYPE_CHECKING:
+    from lerobot_cil.deploy.onnx_backend import OnnxRunner
 
 
 def fc_stack(in_features: int, sizes: tuple[int, ...], dropout: float) -> nn.Sequential:
@@ -158,6 +162,16 @@ class CILPolicy(PreTrainedPolicy):
             std = float(torch.as_tensor(dataset_stats[STATE_KEY]["std"]).flatten()[i])
         self.register_buffer("speed_mean", torch.tensor(mean, dtype=torch.float32))
         self.register_buffer("speed_std", torch.tensor(std, dtype=torch.float32))
+        self._onnx_runner: OnnxRunner | None = None
+
+    @classmethod
+    def from_pretrained(cls, *args: Any, **kwargs: Any) -> "CILPolicy":
+        """LeRobot's loading, then the onnxruntime session when asked for: a bad model file
+        fails here, before `lerobot-rollout` connects the robot, not at the first action."""
+        policy = super().from_pretrained(*args, **kwargs)
+        if policy.config.inference_backend == "onnxruntime":
+            policy.onnx_runner()
+        return policy
 
     # --- architecture hooks --------------------------------------------------------------------
 
@@ -215,11 +229,26 @@ class CILPolicy(PreTrainedPolicy):
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, action_dim) actions in [-1, 1]; non-finite outputs become neutral (0, 0)."""
         self.eval()
+        if self.config.inference_backend == "onnxruntime":
+            return neutralize_non_finite(self.onnx_runner().run(batch))
+        return self.infer(batch)
+
+    def infer(self, batch: dict[str, Tensor]) -> Tensor:
+        """select_action's computation in torch, post-processing included: what the ONNX export traces."""
         images = self._center_images(batch)
         actions, predicted_speed = self._run_network(images, batch)
         action = self.select_heads(actions, batch).float()
         action = self._post_process(action, batch, predicted_speed)
         return neutralize_non_finite(action)
+
+    def onnx_runner(self) -> "OnnxRunner":
+        """The onnxruntime session of the `onnxruntime` backend, built once: from `onnx_path`, or
+        exported from the weights as they are now (later changes to the weights do not reach it)."""
+        if self._onnx_runner is None:
+            from lerobot_cil.deploy.onnx_backend import load_runner
+
+            self._onnx_runner = load_runner(self)
+        return self._onnx_runner
 
     # --- pieces ------------------------------------------------------------------------------------
 
@@ -337,7 +366,8 @@ class BranchedCILPolicy(CILPolicy):
 
     def select_heads(self, actions: Tensor, batch: dict[str, Tensor]) -> Tensor:
         commands = self._commands(batch).to(actions.device)
-        if int(commands.max()) >= actions.shape[1]:
+        # An exported graph cannot hold this check (onnxruntime refuses out-of-range indices itself).
+        if not torch.onnx.is_in_onnx_export() and int(commands.max()) >= actions.shape[1]:
             raise ValueError(f"command {int(commands.max())} has no branch ({actions.shape[1]} branches)")
         index = commands.view(-1, 1, 1).expand(-1, 1, actions.shape[2])
         return actions.gather(1, index).squeeze(1)

@@ -1,0 +1,137 @@
+"""`lerobot-cil export`: a trained CIL policy as an ONNX model, checked against the torch policy.
+
+    lerobot-cil export --policy.path=outputs/train/.../pretrained_model --output=outputs/onnx \
+        [--dataset.repo_id=local/town1 --dataset.root=data/town1] [--policy.max_speed=8 ...]
+
+Writes OUTPUT/model.onnx (the inference path after the preprocessor, post-processing included;
+`lerobot_cil.deploy.onnx_backend`) and OUTPUT/model.json (what it was exported from, and the
+parity). Parity: max |Δaction| between onnxruntime and the torch policy in float32, on generated
+observations and, with a dataset, on recorded ones; above --tolerance nothing is written and the
+exit status is 1. Other `--policy.<field>=value` flags override the checkpoint's config (the
+post-processing ones are baked into the graph). Deploy with
+`lerobot-rollout --policy.path=... --policy.inference_backend=onnxruntime --policy.onnx_path=OUTPUT`.
+"""
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from lerobot_cil.contract import STATE_KEY
+
+BATCH = 16  # observations per parity batch
+
+
+def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
+    from lerobot_cil.deploy.onnx_backend import PARITY_TOLERANCE
+
+    parser = argparse.ArgumentParser(prog="lerobot-cil export", description=__doc__.split("\n")[0])
+    parser.add_argument("--policy.path", dest="policy_path", required=True, help="a pretrained_model folder")
+    parser.add_argument("--output", type=Path, required=True, help="folder for model.onnx and model.json")
+    parser.add_argument("--policy.device", dest="device", default="cpu", help="where the torch policy runs")
+    parser.add_argument(
+        "--dataset.repo_id", dest="repo_id", help="recorded observations for the parity check"
+    )
+    parser.add_argument("--dataset.root", dest="root", type=Path, help="the dataset's local folder")
+    parser.add_argument("--samples", type=int, default=64, help="generated observations checked")
+    parser.add_argument("--dataset_samples", type=int, default=64, help="recorded observations checked")
+    parser.add_argument("--tolerance", type=float, default=PARITY_TOLERANCE, help="max |Δaction| allowed")
+    parser.add_argument("--seed", type=int, default=0)
+    args, rest = parser.parse_known_args(argv)
+    overrides = []
+    for flag in rest:
+        if not flag.startswith("--policy."):
+            parser.error(f"unrecognized argument {flag}")
+        overrides.append("--" + flag.removeprefix("--policy."))
+    if args.samples < 1 or args.dataset_samples < 1:
+        parser.error("--samples and --dataset_samples must be at least 1")
+    if args.root is not None and args.repo_id is None:
+        args.repo_id = f"local/{args.root.name}"
+    return args, overrides
+
+
+def load_policy(path: str, device: str, overrides: list[str]) -> tuple[Any, Any]:
+    """The torch policy and its preprocessor, as lerobot-rollout loads them."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    import lerobot_cil  # noqa: F401  (registers the CIL policy types)
+
+    if not (Path(path) / "config.json").is_file():
+        raise FileNotFoundError(
+            f"--policy.path={path} is not a LeRobot pretrained_model folder (no config.json)"
+        )
+    config = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
+    if not config.type.startswith("cil_"):
+        raise ValueError(
+            f"{path} holds a '{config.type}' policy; export handles cil_branched and cil_command_input"
+        )
+    config.device = device
+    # The reference is the torch policy; this also ignores an onnx backend set in the checkpoint.
+    config.inference_backend, config.onnx_path = "torch", None
+    policy = get_policy_class(config.type).from_pretrained(path, config=config)
+    preprocessor, _ = make_pre_post_processors(
+        config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": device}}
+    )
+    return policy, preprocessor
+
+
+def recorded_batches(
+    policy: Any, preprocessor: Any, repo_id: str, root: Path | None, count: int
+) -> list[dict]:
+    """Evenly spaced frames of the dataset (the policy's camera and state), preprocessed."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(repo_id, root=root)
+    camera = policy.config.camera_key
+    if camera not in dataset.meta.features:
+        raise ValueError(f"{repo_id} has no '{camera}', the camera the policy drives from")
+    indices = torch.linspace(0, len(dataset) - 1, min(count, len(dataset))).round().long().tolist()
+    batches = []
+    for start in range(0, len(indices), BATCH):
+        items = [dataset[i] for i in indices[start : start + BATCH]]
+        observation = {camera: torch.stack([item[camera] for item in items])}
+        if STATE_KEY in items[0]:
+            observation[STATE_KEY] = torch.stack([item[STATE_KEY] for item in items])
+        batches.append(preprocessor(observation))
+    return batches
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lerobot_cil.deploy.onnx_backend import ONNX_FILE, ParityError, export, metadata_path
+
+    args, overrides = parse_args(argv)
+    policy, preprocessor = load_policy(args.policy_path, args.device, overrides)
+    recorded = None
+    if args.repo_id is not None:
+        recorded = recorded_batches(policy, preprocessor, args.repo_id, args.root, args.dataset_samples)
+    try:
+        metadata = export(
+            policy, args.output, recorded, samples=args.samples, tolerance=args.tolerance, seed=args.seed
+        )
+    except ParityError as error:
+        print(f"lerobot-cil export: parity check FAILED, nothing written: {error}", file=sys.stderr)
+        return 1
+    parity = metadata["parity"]
+    checked = f"{parity['generated']} generated"
+    if "recorded" in parity:
+        checked += f" + {parity['recorded']} recorded"
+    model = args.output / ONNX_FILE
+    print(
+        f"Wrote {model} and {metadata_path(model)} ({metadata['policy_type']}, inputs {list(metadata['inputs'])})"
+    )
+    print(
+        f"Parity against the torch policy (float32): max |Δaction| = {parity['max_abs_diff']:.3g} over "
+        f"{checked} observations (tolerance {parity['tolerance']:g}): PASS"
+    )
+    print(
+        f"Deploy: lerobot-rollout --policy.path={args.policy_path} "
+        f"--policy.inference_backend=onnxruntime --policy.onnx_path={args.output} ..."
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
