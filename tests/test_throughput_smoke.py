@@ -64,11 +64,15 @@ def test_tiny_run_reports_every_section(tmp_path, restore_torch_threads, capsys)
         assert math.isfinite(figures["last_loss"])
         assert 0 <= figures["data_share"] <= 1
 
-    assert set(results["inference"]) == {"float32", "bfloat16"}
-    for dtype, figures in results["inference"].items():
+    assert set(results["inference"]) == {"torch float32", "torch bfloat16", "onnxruntime float32"}
+    for label, figures in results["inference"].items():
         assert figures["calls"] == 3
-        for key in ("median_ms", "p90_ms", "mean_ms", "min_ms"):
-            assert _positive_finite(figures[key]), (dtype, key, figures[key])
+        for key in ("median_ms", "p90_ms", "mean_ms", "min_ms", "select_action_median_ms"):
+            assert _positive_finite(figures[key]), (label, key, figures[key])
+    onnx = results["inference"]["onnxruntime float32"]
+    assert "CPUExecutionProvider" in onnx["providers"]
+    assert onnx["max_abs_action_diff_vs_torch"] <= 1e-4  # the same weights, the same actions
+    assert "onnxruntime float32" in report
 
     rows = results["data"]
     measured = {

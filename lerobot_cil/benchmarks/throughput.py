@@ -9,11 +9,14 @@ Sections (``--sections``, any of them):
   twice: the full loop, and the model step alone on a batch already in memory. When the first is
   well below the second, data loading starves the model.
 - ``inference``: batch-1 latency of the stock rollout path (``prepare_observation_for_inference``
-  → preprocessor → ``select_action`` → postprocessor) under ``torch.inference_mode()``.
+  → preprocessor → ``select_action`` → postprocessor) under ``torch.inference_mode()``, and of
+  ``select_action`` alone, for each ``--inference_backends`` entry: ``torch`` (once per dtype) and
+  ``onnxruntime`` (the policy's ONNX graph, float32, the same weights as torch float32). The variants
+  take turns in rounds, so that a change in machine load hits them alike.
 - ``data``: samples/s of random-access ``LeRobotDataset.__getitem__`` and of a DataLoader with 0, 2, …
   workers on a 3-camera dataset, for video storage (torchcodec and PyAV decoding) and image storage.
 
-Training and inference run once per ``--dtypes`` entry (the policy's ``dtype``: float32, or
+Training and torch inference run once per ``--dtypes`` entry (the policy's ``dtype``: float32, or
 bfloat16 autocast). The datasets are generated with ``lerobot_cil.synthetic`` in a temporary folder
 (or ``--root``, where they are kept and reused).
 
@@ -52,6 +55,8 @@ DTYPES = ("float32", "bfloat16")
 STORAGES = ("video", "image")
 BACKENDS = ("torchcodec", "pyav")
 POLICY_TYPES = ("cil_branched", "cil_command_input")
+INFERENCE_BACKENDS = ("torch", "onnxruntime")
+INFERENCE_ROUNDS = 5  # the inference variants alternate this many times
 TORCHCODEC_UNAVAILABLE = (
     "torchcodec unavailable (install the system FFmpeg libraries, e.g. `apt-get install ffmpeg`)"
 )
@@ -77,6 +82,8 @@ class ThroughputOptions:
     video_backend: str = "auto"  # training and inference: auto = torchcodec if it decodes, else pyav
     # Inference.
     inference_calls: int = 200
+    inference_backends: tuple[str, ...] = INFERENCE_BACKENDS
+    onnx_threads: int | None = None  # onnxruntime's intra-op threads; None: one per physical core
     # Data pipeline.
     data_samples: int = 200  # timed random-access __getitem__ calls per variant
     workers: tuple[int, ...] = (0, 2)
@@ -92,6 +99,7 @@ class ThroughputOptions:
     def __post_init__(self) -> None:
         _check_choices("sections", self.sections, SECTIONS)
         _check_choices("dtypes", self.dtypes, DTYPES)
+        _check_choices("inference_backends", self.inference_backends, INFERENCE_BACKENDS)
         _check_choices("storages", self.storages, STORAGES)
         _check_choices("backends", self.backends, BACKENDS)
         _check_choices("policy_type", (self.policy_type,), POLICY_TYPES)
@@ -105,6 +113,8 @@ class ThroughputOptions:
             raise ValueError("--warmup, --num_workers and --workers must not be negative")
         if self.prefetch_factor < 1:
             raise ValueError(f"--prefetch_factor must be at least 1, got {self.prefetch_factor}")
+        if self.onnx_threads is not None and self.onnx_threads < 1:
+            raise ValueError(f"--onnx_threads must be at least 1, got {self.onnx_threads}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"--threads must be at least 1, got {self.threads}")
         if self.episodes > self.frames:
@@ -159,6 +169,13 @@ def build_parser() -> argparse.ArgumentParser:
     add("--train_storage", default=defaults.train_storage, choices=STORAGES)
     add("--video_backend", default=defaults.video_backend, choices=("auto", *BACKENDS))
     add("--inference_calls", type=int, default=defaults.inference_calls)
+    add(
+        "--inference_backends",
+        type=_words,
+        default=defaults.inference_backends,
+        help="comma list of torch,onnxruntime",
+    )
+    add("--onnx_threads", type=int, default=None, help="onnxruntime threads (default: one per core)")
     add("--data_samples", type=int, default=defaults.data_samples, help="timed __getitem__ calls")
     add("--workers", type=_ints, default=defaults.workers, help="comma list of DataLoader worker counts")
     add("--storages", type=_words, default=defaults.storages, help="comma list of video,image")
@@ -375,7 +392,9 @@ class PolicyBundle:
     postprocessor: Any
 
 
-def build_policy(options: ThroughputOptions, dtype: str, meta: Any) -> PolicyBundle:
+def build_policy(
+    options: ThroughputOptions, dtype: str, meta: Any, inference_backend: str = "torch", **overrides: Any
+) -> PolicyBundle:
     """The policy and its processors, made by LeRobot's factories as lerobot-train makes them."""
     from lerobot.configs import PreTrainedConfig
     from lerobot.policies.factory import make_policy, make_pre_post_processors
@@ -383,7 +402,9 @@ def build_policy(options: ThroughputOptions, dtype: str, meta: Any) -> PolicyBun
     import lerobot_cil  # noqa: F401  (registers the CIL policy types)
 
     config_class = PreTrainedConfig.get_choice_class(options.policy_type)
-    config = config_class(device=options.device, dtype=dtype)
+    config = config_class(
+        device=options.device, dtype=dtype, inference_backend=inference_backend, **overrides
+    )
     policy = make_policy(config, ds_meta=meta)
     preprocessor, postprocessor = make_pre_post_processors(config, dataset_stats=meta.stats)
     return PolicyBundle(config, policy, preprocessor, postprocessor)
@@ -485,42 +506,92 @@ def bench_train(
     }
 
 
-def bench_inference(
-    options: ThroughputOptions, dtype: str, dataset: Any, device: torch.device
-) -> dict[str, Any]:
+def inference_variants(options: ThroughputOptions, meta: Any) -> dict[str, PolicyBundle]:
+    """label -> policy bundle: torch per dtype, then onnxruntime (with torch float32's weights)."""
+    variants = {}
+    if "torch" in options.inference_backends:
+        variants = {f"torch {dtype}": build_policy(options, dtype, meta) for dtype in options.dtypes}
+    if "onnxruntime" in options.inference_backends:
+        bundle = build_policy(
+            options, "float32", meta, inference_backend="onnxruntime", onnx_threads=options.onnx_threads
+        )
+        if "torch float32" in variants:
+            bundle.policy.load_state_dict(variants["torch float32"].policy.state_dict())
+        bundle.policy.onnx_runner()  # exported now, not in the first timed call
+        variants["onnxruntime float32"] = bundle
+    return variants
+
+
+def bench_inference(options: ThroughputOptions, dataset: Any, device: torch.device) -> dict[str, Any]:
     from lerobot.policies.utils import prepare_observation_for_inference
 
-    bundle = build_policy(options, dtype, dataset.meta)
-    policy, preprocessor, postprocessor = bundle.policy, bundle.preprocessor, bundle.postprocessor
-    policy.eval()
-    policy.reset()
-    preprocessor.reset()
-    postprocessor.reset()
+    variants = inference_variants(options, dataset.meta)
     # One frame as a robot delivers it: the centre camera H x W x 3 uint8 and the raw state.
     item = dataset[0]
-    camera = bundle.config.camera_key
+    camera = next(iter(variants.values())).config.camera_key
     frame = {
         camera: np.ascontiguousarray(item[camera].permute(1, 2, 0).numpy()),
         STATE_KEY: item[STATE_KEY].numpy().copy(),
     }
     task = item.get("task", "")
-    times: list[float] = []
-    action = None
+
+    def full_path(bundle: PolicyBundle) -> torch.Tensor:
+        # Rollout's order (lerobot.rollout.inference.sync); the postprocessor returns a CPU tensor.
+        observation = prepare_observation_for_inference(dict(frame), device, task, "")
+        action = bundle.postprocessor(bundle.policy.select_action(bundle.preprocessor(observation)))
+        _sync(device)
+        return action
+
+    times: dict[str, dict[str, list[float]]] = {}
+    actions: dict[str, torch.Tensor] = {}
+    calls: list[tuple[str, str, Callable[[], Any]]] = []
     with torch.inference_mode():
-        for i in tqdm(
-            range(options.warmup + options.inference_calls), desc=f"inference {dtype}", unit="call"
-        ):
-            start = time.perf_counter()
-            # Rollout's order (lerobot.rollout.inference.sync); the postprocessor returns a CPU tensor.
-            observation = prepare_observation_for_inference(dict(frame), device, task, "")
-            action = postprocessor(policy.select_action(preprocessor(observation)))
-            _sync(device)
-            if i >= options.warmup:
-                times.append(time.perf_counter() - start)
-    assert action is not None and action.shape[0] == 1 and bool(torch.isfinite(action).all())
-    ms = 1000 * np.asarray(times)
+        for label, bundle in variants.items():
+            for part in (bundle.policy, bundle.preprocessor, bundle.postprocessor):
+                part.reset()
+            bundle.policy.eval()
+            batch = bundle.preprocessor(prepare_observation_for_inference(dict(frame), device, task, ""))
+            calls.append((label, "full", lambda b=bundle: full_path(b)))
+            calls.append(
+                (label, "model", lambda b=bundle, x=batch: (b.policy.select_action(x), _sync(device)))
+            )
+            times[label] = {"full": [], "model": []}
+        for *_, call in calls:
+            for _ in range(options.warmup):
+                call()
+        rounds = min(INFERENCE_ROUNDS, options.inference_calls)
+        per_round = [len(r) for r in np.array_split(np.arange(options.inference_calls), rounds)]
+        with tqdm(total=len(calls) * options.inference_calls, desc="inference", unit="call") as bar:
+            for count in per_round:
+                for label, what, call in calls:
+                    for _ in range(count):
+                        start = time.perf_counter()
+                        call()
+                        times[label][what].append(time.perf_counter() - start)
+                    bar.update(count)
+        for label, bundle in variants.items():
+            actions[label] = full_path(bundle)
+    results: dict[str, Any] = {}
+    reference = actions.get("torch float32")
+    for label, bundle in variants.items():
+        action = actions[label]
+        assert action.shape[0] == 1 and bool(torch.isfinite(action).all())
+        backend, dtype = label.split()
+        row: dict[str, Any] = {"backend": backend, "dtype": dtype, "calls": options.inference_calls}
+        row.update(_latency(times[label]["full"]))
+        row["select_action_median_ms"] = float(np.median(1000 * np.asarray(times[label]["model"])))
+        if backend == "onnxruntime":
+            row["providers"] = bundle.policy.onnx_runner().providers
+            row["threads"] = bundle.policy.onnx_runner().describe_threads()
+            if reference is not None:
+                row["max_abs_action_diff_vs_torch"] = float((action - reference).abs().max())
+        results[label] = row
+    return results
+
+
+def _latency(seconds: list[float]) -> dict[str, float]:
+    ms = 1000 * np.asarray(seconds)
     return {
-        "calls": len(times),
         "median_ms": float(np.median(ms)),
         "p90_ms": float(np.percentile(ms, 90)),
         "mean_ms": float(ms.mean()),
@@ -637,9 +708,7 @@ def run(options: ThroughputOptions) -> dict[str, Any]:
                 for dtype in options.dtypes
             }
         if "inference" in options.sections:
-            results["inference"] = {
-                dtype: bench_inference(options, dtype, model_dataset, device) for dtype in options.dtypes
-            }
+            results["inference"] = bench_inference(options, model_dataset, device)
         if "data" in options.sections:
             results["data"] = bench_data(options, paths, problem, device)
     return results
@@ -749,24 +818,33 @@ def format_report(results: dict[str, Any]) -> str:
         ]
     if "inference" in results:
         first = next(iter(results["inference"].values()))
+        torch_median = results["inference"].get("torch float32", {}).get("median_ms")
         parts += [
             "",
             f"Batch-1 inference (observation -> preprocessor -> select_action -> postprocessor), "
-            f"{first['calls']} calls",
+            f"{first['calls']} calls per variant, in {INFERENCE_ROUNDS} alternating rounds",
             _table(
-                ["dtype", "median ms", "p90 ms", "mean ms", "min ms"],
+                ["backend", "median ms", "p90 ms", "mean ms", "min ms", "select_action alone", "vs torch"],
                 [
                     [
-                        dtype,
+                        label,
                         f"{r['median_ms']:.2f}",
                         f"{r['p90_ms']:.2f}",
                         f"{r['mean_ms']:.2f}",
                         f"{r['min_ms']:.2f}",
+                        f"{r['select_action_median_ms']:.2f} ms",
+                        f"{torch_median / r['median_ms']:.2f}x" if torch_median else "-",
                     ]
-                    for dtype, r in results["inference"].items()
+                    for label, r in results["inference"].items()
                 ],
             ),
         ]
+        for label, r in results["inference"].items():
+            if "providers" in r:
+                diff = r.get("max_abs_action_diff_vs_torch")
+                same = f", max |Δaction| vs torch float32 {diff:.2g}" if diff is not None else ""
+                providers = ", ".join(r["providers"])
+                parts.append(f"  {label}: onnxruntime on {providers} ({r['threads']}){same}")
     if "data" in results:
         rows = []
         for r in results["data"]:

@@ -186,13 +186,21 @@ def available_providers() -> list[str]:
 class OnnxRunner:
     """One onnxruntime session of an exported graph, fed from a preprocessed LeRobot batch."""
 
-    def __init__(self, model: bytes | Path, expected_inputs: list[str], source: str):
+    def __init__(
+        self, model: bytes | Path, expected_inputs: list[str], source: str, threads: int | None = None
+    ):
         import onnxruntime as ort
 
         options = ort.SessionOptions()
-        # As many threads as torch would use, so --threads / torch.set_num_threads apply to both.
-        options.intra_op_num_threads = torch.get_num_threads()
+        options.intra_op_num_threads = threads or 0  # 0: onnxruntime's default, one per physical core
         options.log_severity_level = 3  # errors only
+        # Idle onnxruntime threads spin for a while after each run. If torch runs its pre- and
+        # postprocessor ops on several threads, those wait for the cores the spinners hold (measured
+        # 8 ms per rollout call instead of 3.3); with one torch thread, spinning saves ~0.5 ms.
+        # Decided when the session is made: run with OMP_NUM_THREADS=1 to get the fast setting.
+        self.spinning = torch.get_num_threads() == 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spinning else "0")
+        self.threads = threads
         data = model if isinstance(model, bytes) else str(model)
         try:
             self.session = ort.InferenceSession(data, options, providers=available_providers())
@@ -217,6 +225,13 @@ class OnnxRunner:
         self.state_width = state.shape[1] if state is not None else None
         self.providers = self.session.get_providers()
         self.source = source
+
+    def describe_threads(self) -> str:
+        if self.threads:
+            count = f"{self.threads} thread{'s' if self.threads > 1 else ''}"
+        else:
+            count = "threads: one per physical core"
+        return f"{count}, spinning {'on' if self.spinning else 'off'}"
 
     def run(self, batch: dict[str, Tensor]) -> Tensor:
         """The (B, action_dim) action, on the device of the batch's tensors."""
@@ -409,17 +424,20 @@ def load_runner(policy: "CILPolicy") -> OnnxRunner:
     config = policy.config
     names = graph_inputs(config)
     if config.onnx_path is None:
-        runner = OnnxRunner(export_graph(policy), names, "the graph exported at load time")
+        runner = OnnxRunner(
+            export_graph(policy), names, "the graph exported at load time", config.onnx_threads
+        )
     else:
         model = resolve_model_path(config.onnx_path)
         check_exported_from(read_metadata(model), policy, model)
-        runner = OnnxRunner(model, names, str(model))
+        runner = OnnxRunner(model, names, str(model), config.onnx_threads)
     batches = [generated_inputs(policy, LOAD_CHECK_SAMPLES, seed=1)]
     worst = check_parity(policy, runner, batches, PARITY_TOLERANCE, "generated")
     logger.info(
-        "onnxruntime backend: %s on %s, max |Δaction| against torch %.2g",
+        "onnxruntime backend: %s on %s (%s), max |Δaction| against torch %.2g",
         runner.source,
         ", ".join(runner.providers),
+        runner.describe_threads(),
         worst,
     )
     return runner

@@ -117,6 +117,7 @@ class CILConfig(PreTrainedConfig):
     # when the policy loads (a few seconds, parity-checked, nothing written to disk).
     inference_backend: Literal["torch", "onnxruntime"] = "torch"
     onnx_path: str | None = None
+    onnx_threads: int | None = None  # onnxruntime's intra-op threads; None: one per physical core
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -160,6 +161,8 @@ class CILConfig(PreTrainedConfig):
             raise ValueError(
                 f"inference_backend must be 'torch' or 'onnxruntime', got {self.inference_backend!r}"
             )
+        if self.onnx_threads is not None and self.onnx_threads < 1:
+            raise ValueError(f"onnx_threads must be at least 1, got {self.onnx_threads}")
         if self.onnx_path is not None and self.inference_backend != "onnxruntime":
             # A model file that would silently go unused is most likely a forgotten flag.
             raise ValueError(

@@ -228,7 +228,8 @@ class CILPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, action_dim) actions in [-1, 1]; non-finite outputs become neutral (0, 0)."""
-        self.eval()
+        if self.training:  # eval() walks every module: ~0.1 ms of a 2 ms call when done each time
+            self.eval()
         if self.config.inference_backend == "onnxruntime":
             return neutralize_non_finite(self.onnx_runner().run(batch))
         return self.infer(batch)
