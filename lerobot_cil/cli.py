@@ -25,6 +25,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.deploy.export",
         "a trained policy as an ONNX model for onnxruntime, parity-checked against torch",
     ),
+    "latency": (
+        "lerobot_cil.benchmarks.latency",
+        "camera-to-override latency of lerobot-rollout on the fake truck, torch vs onnxruntime",
+    ),
     "convert-corl2017": (
         "lerobot_cil.convert.corl2017",
         "convert the CARLA CoRL2017 HDF5 files into a CIL dataset",

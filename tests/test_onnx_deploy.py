@@ -99,12 +99,13 @@ def test_rollout_inference_path_runs_onnxruntime(exported, dataset):
     engines = {}
     for backend, flags in {
         "torch": [],
-        "file": ["--inference_backend=onnxruntime", f"--onnx_path={out}"],
+        "file": ["--inference_backend=onnxruntime", f"--onnx_path={out}", "--onnx_threads=1"],
         "at_load": ["--inference_backend=onnxruntime"],
     }.items():
         policy, pre, post = rollout_load(ckpt, dataset, *flags)
         if backend != "torch":
             assert policy._onnx_runner is not None  # built by from_pretrained, before any robot
+            assert policy._onnx_runner.threads == (1 if backend == "file" else None)
 
             def no_torch(batch):
                 raise AssertionError("the onnxruntime backend ran the torch network")

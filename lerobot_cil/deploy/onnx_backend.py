@@ -423,16 +423,20 @@ def load_runner(policy: "CILPolicy") -> OnnxRunner:
     policy, or a graph exported from the policy's weights now; either way parity-checked."""
     config = policy.config
     names = graph_inputs(config)
+    tolerance = PARITY_TOLERANCE
     if config.onnx_path is None:
         runner = OnnxRunner(
             export_graph(policy), names, "the graph exported at load time", config.onnx_threads
         )
     else:
         model = resolve_model_path(config.onnx_path)
-        check_exported_from(read_metadata(model), policy, model)
+        metadata = read_metadata(model)
+        check_exported_from(metadata, policy, model)
         runner = OnnxRunner(model, names, str(model), config.onnx_threads)
+        # The tolerance the model was exported with (`lerobot-cil export --tolerance`).
+        tolerance = float(metadata.get("parity", {}).get("tolerance", PARITY_TOLERANCE))
     batches = [generated_inputs(policy, LOAD_CHECK_SAMPLES, seed=1)]
-    worst = check_parity(policy, runner, batches, PARITY_TOLERANCE, "generated")
+    worst = check_parity(policy, runner, batches, tolerance, "generated")
     logger.info(
         "onnxruntime backend: %s on %s (%s), max |Δaction| against torch %.2g",
         runner.source,

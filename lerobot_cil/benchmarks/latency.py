@@ -1,0 +1,222 @@
+"""Camera-to-override latency of `lerobot-rollout` on the truck stack, without a truck.
+
+    lerobot-cil latency --backends=torch,onnxruntime --fps=30 --duration=30
+
+This process runs the frame server (LeRobot's `zmq` camera protocol) and the simulated ArduPilot
+Rover; the stock `lerobot-rollout` runs in a subprocess with `--robot.type=traxxas`, as on the truck.
+The frames alternate between a dark and a bright one, each held for 4-8 camera frames (a random
+count, so that frame changes fall at every phase of the rollout loop). The policy is the paper's
+network with its last steering layer set so that the dark frame steers -0.1 and the bright one +0.1
+(no speed input, throttle 0: the fake truck stays put). Latency of a frame change: from the moment
+the frame server publishes the first frame of the new kind (its capture, for a real camera) to the
+first RC_CHANNELS_OVERRIDE the autopilot receives that steers the new way. It includes the wait for
+the next tick of the rollout loop (up to one period of `--fps`), JPEG decoding, the pre- and
+postprocessor, the policy, and the robot's I/O thread. Figures are measured, never asserted.
+"""
+
+import argparse
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_cil.contract import STATE_KEY
+
+WIDTH, HEIGHT = 200, 88
+# frame kind -> the steering the crafted policy outputs for it: small, because the gain that puts
+# these two frames apart also amplifies float32 rounding (parity is checked at 1e-4 on noise images)
+STEER = {0: -0.1, 1: 0.1}
+NEUTRAL_PWM = 1500
+UNSET = (0, 65535)  # override values that release or ignore a channel
+
+
+def frames() -> dict[int, np.ndarray]:
+    dark = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+    bright = np.full((HEIGHT, WIDTH, 3), 255, np.uint8)
+    return {0: dark, 1: bright}
+
+
+def write_checkpoint(path: Path) -> None:
+    """The paper's network (random weights) whose steering tells the two frames apart."""
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    import lerobot_cil  # noqa: F401  (registers the CIL policy types)
+    from lerobot_cil.benchmarks.throughput import quiet_libraries
+    from lerobot_cil.policies import BranchedCILConfig
+    from lerobot_cil.synthetic import write_command_following_dataset
+
+    with quiet_libraries():
+        dataset = write_command_following_dataset(
+            path.parent / "dataset",
+            repo_id="local/latency",
+            episodes=1,
+            frames_per_episode=8,
+            use_videos=False,
+        )
+    # The truck's speed moves as it drives; without speed input the steering is the image's alone.
+    config = BranchedCILConfig(device="cpu", use_speed_input=False, predict_speed=False)
+    policy = make_policy(config, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
+    policy.eval()
+    observation = {
+        config.camera_key: torch.stack([torch.from_numpy(f).permute(2, 0, 1) for f in frames().values()]),
+        STATE_KEY: torch.zeros(2, 2),
+    }
+    batch = pre(observation)
+    with torch.no_grad():
+        joint = policy.network.joint(policy.network.image(batch[config.camera_key]))
+        for head in policy.network.heads:
+            hidden, last = head[0](joint), head[-1]  # what the last layer sees for each frame
+            delta = hidden[1] - hidden[0]
+            last.weight.zero_()
+            last.bias.zero_()
+            # steering(dark) = STEER[0], steering(bright) = STEER[1]; throttle 0
+            last.weight[0] = (STEER[1] - STEER[0]) * delta / delta.dot(delta)
+            last.bias[0] = STEER[0] - last.weight[0].dot(hidden[0])
+        steering = policy.select_action(batch)[:, 0]
+    assert torch.allclose(steering, torch.tensor([STEER[0], STEER[1]]), atol=1e-3), steering
+    for part in (policy, pre, post):
+        part.save_pretrained(path)
+
+
+class Publisher:
+    """Publishes the frames at `fps`, switching kind every 4-8 frames; remembers each switch."""
+
+    def __init__(self, server: Any, fps: float, seed: int = 0):
+        self.server, self.period = server, 1.0 / fps
+        self.switches: list[tuple[float, int]] = []  # (perf_counter at publish, new kind)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._rng = random.Random(seed)
+
+    def _run(self) -> None:
+        images = frames()
+        kind, left = 0, self._rng.randint(4, 8)
+        next_at = time.monotonic()
+        while not self._stop.is_set():
+            left -= 1
+            if left < 0:
+                kind, left = 1 - kind, self._rng.randint(4, 8) - 1
+                self.switches.append((time.perf_counter(), kind))
+            self.server.publish({"center": images[kind]})
+            next_at += self.period
+            self._stop.wait(max(0.0, next_at - time.monotonic()))
+
+    def __enter__(self) -> "Publisher":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
+def latencies(switches: list[tuple[float, int]], received: list[Any]) -> list[float]:
+    """Seconds from each frame switch to the first override that steers the new way."""
+    steering = [(r.at, r.values[0]) for r in received if r.values[0] not in UNSET]
+    out = []
+    for (at, kind), following in zip(switches, [*switches[1:], (float("inf"), -1)], strict=True):
+        for when, pwm in steering:
+            if when > following[0]:
+                break  # the next switch came first (e.g. the rollout had not started yet)
+            if when > at and (pwm > NEUTRAL_PWM) == (STEER[kind] > 0) and pwm != NEUTRAL_PWM:
+                out.append(when - at)
+                break
+    return out
+
+
+def measure(backend: str, checkpoint: Path, options: argparse.Namespace) -> dict[str, Any]:
+    from lerobot_cil.truck.fake_autopilot import FakeRover
+    from lerobot_cil.truck.frame_server import FrameServer
+    from lerobot_cil.truck.testing import zmq_cameras_cli
+
+    def hands_off(t: float) -> dict[int, int]:
+        return {1: 1500, 2: 1500, 3: 1500, 4: 1500}
+
+    radio = {5: 1000, 6: 1000, 7: 2000}  # command switch low, follow off, engage switch up
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    flags = []
+    if backend == "onnxruntime":
+        flags = ["--policy.inference_backend=onnxruntime"]
+        env["OMP_NUM_THREADS"] = "1"  # the deployment setting (README, "Deploy with ONNX")
+    with (
+        FakeRover(
+            radio=radio, radio_script=hands_off, heartbeat_s=0.2, params={"RC_OVERRIDE_TIME": 60}
+        ) as rover,
+        FrameServer(0, fps=options.camera_fps) as server,
+        Publisher(server, options.camera_fps) as publisher,
+    ):
+        command = [
+            str(Path(sys.executable).parent / "lerobot-rollout"),
+            "--strategy.type=base",
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            *flags,
+            "--robot.type=traxxas",
+            f"--robot.mavlink_url=udpout:127.0.0.1:{rover.port}",
+            f"--robot.cameras={zmq_cameras_cli(server.port, names=('center',))}",
+            "--robot.diagnostics_in_state=false",
+            "--robot.connect_timeout_s=5",
+            f"--fps={options.fps}",
+            f"--duration={options.duration}",
+            "--play_sounds=false",
+            "--return_to_initial_position=false",
+        ]
+        result = subprocess.run(
+            command, capture_output=True, text=True, env=env, timeout=options.duration + 120
+        )
+        if result.returncode != 0:
+            raise RuntimeError(f"lerobot-rollout failed:\n{result.stdout[-2000:]}{result.stderr[-4000:]}")
+        received = list(rover.received)
+        switches = list(publisher.switches)
+    ms = 1000 * np.asarray(latencies(switches, received))
+    if ms.size == 0:
+        raise RuntimeError("no frame switch reached the autopilot: did the policy drive?")
+    return {
+        "backend": backend,
+        "samples": int(ms.size),
+        "switches": len(switches),
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "min_ms": float(ms.min()),
+        "max_ms": float(ms.max()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lerobot-cil latency", description=__doc__.split("\n")[0])
+    parser.add_argument("--backends", default="torch,onnxruntime", help="comma list of torch,onnxruntime")
+    parser.add_argument("--fps", type=int, default=30, help="lerobot-rollout's control loop rate")
+    parser.add_argument("--camera_fps", type=float, default=30.0, help="the frame server's rate")
+    parser.add_argument("--duration", type=float, default=30.0, help="seconds of rollout per backend")
+    options = parser.parse_args(argv)
+    backends = [b.strip() for b in options.backends.split(",") if b.strip()]
+    if not backends or any(b not in ("torch", "onnxruntime") for b in backends):
+        parser.error(f"--backends takes torch and/or onnxruntime, got {options.backends!r}")
+    with tempfile.TemporaryDirectory(prefix="cil_latency_") as tmp:
+        checkpoint = Path(tmp) / "policy"
+        write_checkpoint(checkpoint)
+        rows = [measure(backend, checkpoint, options) for backend in backends]
+    print(
+        f"Camera-to-override latency, lerobot-rollout --fps={options.fps}, camera {options.camera_fps:g} fps, "
+        f"{options.duration:g} s per backend (frame published -> first RC_CHANNELS_OVERRIDE acting on it)"
+    )
+    print(f"{'backend':<12} {'samples':>7} {'median ms':>10} {'p99 ms':>8} {'min ms':>7} {'max ms':>7}")
+    for r in rows:
+        print(
+            f"{r['backend']:<12} {r['samples']:>7} {r['median_ms']:>10.1f} {r['p99_ms']:>8.1f} "
+            f"{r['min_ms']:>7.1f} {r['max_ms']:>7.1f}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
