@@ -180,6 +180,13 @@ def test_post_processing_is_inside_the_graph(dataset):
     assert torch.allclose(runner.run(batch), policy.select_action(batch), atol=1e-6)
 
 
+def test_bfloat16_policy_exports_in_float32(dataset, tmp_path):
+    policy, _, _ = build(BranchedCILConfig, dataset, dtype="bfloat16", **TINY_BRANCHED)
+    metadata = onnx_backend.export(policy, tmp_path, samples=8)
+    assert metadata["parity"]["max_abs_diff"] <= 1e-4  # against torch in float32, not bfloat16
+    assert policy.config.dtype == "bfloat16"  # left as it was
+
+
 def test_non_finite_inputs_become_neutral_with_onnxruntime(exported, dataset):
     ckpt, out = exported
     policy, pre, post = rollout_load(ckpt, dataset, "--inference_backend=onnxruntime", f"--onnx_path={out}")

@@ -69,6 +69,7 @@ def load_policy(path: str, device: str, overrides: list[str]) -> tuple[Any, Any]
             f"{path} holds a '{config.type}' policy; export handles cil_branched and cil_command_input"
         )
     config.device = device
+    config.pretrained_path = Path(path)  # as LeRobot's own CLIs set it; model.json names it
     # The reference is the torch policy; this also ignores an onnx backend set in the checkpoint.
     config.inference_backend, config.onnx_path = "torch", None
     policy = get_policy_class(config.type).from_pretrained(path, config=config)
@@ -84,7 +85,10 @@ def recorded_batches(
     """Evenly spaced frames of the dataset (the policy's camera and state), preprocessed."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    dataset = LeRobotDataset(repo_id, root=root)
+    from lerobot_cil.benchmarks.throughput import quiet_libraries
+
+    with quiet_libraries():  # LeRobot's screens-long torchcodec fallback traceback
+        dataset = LeRobotDataset(repo_id, root=root)
     camera = policy.config.camera_key
     if camera not in dataset.meta.features:
         raise ValueError(f"{repo_id} has no '{camera}', the camera the policy drives from")
@@ -126,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         f"Parity against the torch policy (float32): max |Δaction| = {parity['max_abs_diff']:.3g} over "
         f"{checked} observations (tolerance {parity['tolerance']:g}): PASS"
     )
+    # The settings baked into the graph must be given to the rollout as well.
+    same = "".join(f" --policy.{flag.removeprefix('--')}" for flag in overrides)
     print(
-        f"Deploy: lerobot-rollout --policy.path={args.policy_path} "
+        f"Deploy: lerobot-rollout --policy.path={args.policy_path}{same} "
         f"--policy.inference_backend=onnxruntime --policy.onnx_path={args.output} ..."
     )
     return 0
