@@ -168,9 +168,7 @@ def test_post_processing_is_inside_the_graph(dataset):
             heads[command][-1].bias.copy_(torch.tensor([0.3, throttle]))
         speed_head.weight.zero_()
         speed_head.bias.fill_((5.0 - policy.speed_mean.item()) / policy.speed_std.item())
-    runner = onnx_backend.OnnxRunner(
-        onnx_backend.export_graph(policy), onnx_backend.graph_inputs(policy.config), "test"
-    )
+    runner = onnx_backend.OnnxRunner(onnx_backend.export_graph(policy), policy.config, "test")
     batch = onnx_backend.generated_inputs(policy, 4, seed=0)
     batch[COMMAND_KEY] = torch.tensor([STRAIGHT, STRAIGHT, RIGHT, RIGHT])
     speeds = torch.tensor([0.0, 4.0, 9.0, 4.0])  # standing; a light brake; above the cap; driving
@@ -178,6 +176,10 @@ def test_post_processing_is_inside_the_graph(dataset):
     throttle = runner.run(batch)[:, 1]
     assert throttle.tolist() == pytest.approx([policy.config.avoid_stopping_throttle, 0.0, 0.0, 0.8])
     assert torch.allclose(runner.run(batch), policy.select_action(batch), atol=1e-6)
+    for bad in (-1, 4):  # onnxruntime alone would take -1 as the last branch
+        batch[COMMAND_KEY] = torch.tensor([STRAIGHT, STRAIGHT, RIGHT, bad])
+        with pytest.raises(ValueError, match=f"command {bad} has no branch"):
+            runner.run(batch)
 
 
 def test_bfloat16_policy_exports_in_float32(dataset, tmp_path):

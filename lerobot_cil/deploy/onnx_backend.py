@@ -88,6 +88,11 @@ def graph_inputs(config: "CILConfig") -> list[str]:
     return names
 
 
+def command_count(config: "CILConfig") -> int:
+    """How many command indices the network has a branch (or a one-hot slot) for."""
+    return getattr(config, "num_branches", None) or getattr(config, "num_commands", NUM_COMMANDS)
+
+
 class InferenceGraph(nn.Module):
     """`CILPolicy.infer` on positional inputs, the form `torch.onnx.export` traces."""
 
@@ -168,8 +173,7 @@ def generated_inputs(policy: "CILPolicy", count: int, seed: int) -> dict[str, Te
             state[:, config.state_index(config.speed_column)] = (speed - mean) / std
         batch[STATE_KEY] = state
     if config.conditioning_type() == "command":
-        commands = getattr(config, "num_branches", None) or getattr(config, "num_commands", NUM_COMMANDS)
-        batch[COMMAND_KEY] = torch.arange(count) % min(commands, NUM_COMMANDS)
+        batch[COMMAND_KEY] = torch.arange(count) % min(command_count(config), NUM_COMMANDS)
     return {k: v.to(device) for k, v in batch.items()}
 
 
@@ -186,10 +190,12 @@ def available_providers() -> list[str]:
 class OnnxRunner:
     """One onnxruntime session of an exported graph, fed from a preprocessed LeRobot batch."""
 
-    def __init__(
-        self, model: bytes | Path, expected_inputs: list[str], source: str, threads: int | None = None
-    ):
+    def __init__(self, model: bytes | Path, config: "CILConfig", source: str, threads: int | None = None):
         import onnxruntime as ort
+
+        expected_inputs = graph_inputs(config)
+        # ONNX's gather and one-hot take a negative index from the end where torch refuses it.
+        self.commands = command_count(config) if COMMAND_KEY in expected_inputs else None
 
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or 0  # 0: onnxruntime's default, one per physical core
@@ -247,6 +253,9 @@ class OnnxRunner:
             device = value.device
             if name == COMMAND_KEY:
                 value = value.reshape(-1).long()
+                bad = (value < 0) | (value >= self.commands)
+                if bool(bad.any()):
+                    raise ValueError(f"command {int(value[bad][0])} has no branch (0..{self.commands - 1})")
             elif name == STATE_KEY:
                 value = value.reshape(-1, self.state_width).float()  # (1, D) or (B, D) alike
             else:
@@ -379,8 +388,7 @@ def export(
     import onnxruntime as ort
 
     model = export_graph(policy)
-    names = graph_inputs(policy.config)
-    runner = OnnxRunner(model, names, "the exported graph")
+    runner = OnnxRunner(model, policy.config, "the exported graph")
     step = 16
     generated = [
         generated_inputs(policy, min(step, samples - start), seed + start)
@@ -422,17 +430,16 @@ def load_runner(policy: "CILPolicy") -> OnnxRunner:
     """The session of the `onnxruntime` backend: the file of `onnx_path`, checked against the
     policy, or a graph exported from the policy's weights now; either way parity-checked."""
     config = policy.config
-    names = graph_inputs(config)
     tolerance = PARITY_TOLERANCE
     if config.onnx_path is None:
         runner = OnnxRunner(
-            export_graph(policy), names, "the graph exported at load time", config.onnx_threads
+            export_graph(policy), config, "the graph exported at load time", config.onnx_threads
         )
     else:
         model = resolve_model_path(config.onnx_path)
         metadata = read_metadata(model)
         check_exported_from(metadata, policy, model)
-        runner = OnnxRunner(model, names, str(model), config.onnx_threads)
+        runner = OnnxRunner(model, config, str(model), config.onnx_threads)
         # The tolerance the model was exported with (`lerobot-cil export --tolerance`).
         tolerance = float(metadata.get("parity", {}).get("tolerance", PARITY_TOLERANCE))
     batches = [generated_inputs(policy, LOAD_CHECK_SAMPLES, seed=1)]

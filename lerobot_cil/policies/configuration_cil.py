@@ -114,7 +114,7 @@ class CILConfig(PreTrainedConfig):
     # post-processing included, always in float32. With `onnx_path` (a `lerobot-cil export`
     # output folder or its model.onnx) that file is used, after checking that it was exported
     # from these weights and settings; without, the graph is exported from the loaded weights
-    # when the policy loads (a few seconds, parity-checked, nothing written to disk).
+    # when the policy loads (about a second for the paper's network, parity-checked, not saved).
     inference_backend: Literal["torch", "onnxruntime"] = "torch"
     onnx_path: str | None = None
     onnx_threads: int | None = None  # onnxruntime's intra-op threads; None: one per physical core

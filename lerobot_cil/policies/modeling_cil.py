@@ -367,7 +367,7 @@ class BranchedCILPolicy(CILPolicy):
 
     def select_heads(self, actions: Tensor, batch: dict[str, Tensor]) -> Tensor:
         commands = self._commands(batch).to(actions.device)
-        # An exported graph cannot hold this check (onnxruntime refuses out-of-range indices itself).
+        # An exported graph cannot hold this check; the onnxruntime backend makes it before each run.
         if not torch.onnx.is_in_onnx_export() and int(commands.max()) >= actions.shape[1]:
             raise ValueError(f"command {int(commands.max())} has no branch ({actions.shape[1]} branches)")
         index = commands.view(-1, 1, 1).expand(-1, 1, actions.shape[2])
