@@ -149,6 +149,16 @@ class CILConfig(PreTrainedConfig):
     compile_model: bool = True
     compile_after_steps: int = 100
 
+    # What computes `select_action` (lerobot-rollout, lerobot-eval, the benchmark): "torch", or
+    # "onnxruntime" running the ONNX graph of the whole inference path after the preprocessor,
+    # post-processing included, always in float32. With `onnx_path` (a `lerobot-cil export`
+    # output folder or its model.onnx) that file is used, after checking that it was exported
+    # from these weights and settings; without, the graph is exported from the loaded weights
+    # when the policy loads (about a second for the paper's network, parity-checked, not saved).
+    inference_backend: Literal["torch", "onnxruntime"] = "torch"
+    onnx_path: str | None = None
+    onnx_threads: int | None = None  # onnxruntime's intra-op threads; None: one per physical core
+
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
@@ -207,6 +217,17 @@ class CILConfig(PreTrainedConfig):
             raise ValueError(
                 f"side_cameras {unknown} are not the contract's side cameras {list(SIDE_CAMERA_YAW_SIGN)}: "
                 "the steering correction needs to know which way each camera is turned"
+            )
+        if self.inference_backend not in ("torch", "onnxruntime"):
+            raise ValueError(
+                f"inference_backend must be 'torch' or 'onnxruntime', got {self.inference_backend!r}"
+            )
+        if self.onnx_threads is not None and self.onnx_threads < 1:
+            raise ValueError(f"onnx_threads must be at least 1, got {self.onnx_threads}")
+        if self.onnx_path is not None and self.inference_backend != "onnxruntime":
+            # A model file that would silently go unused is most likely a forgotten flag.
+            raise ValueError(
+                f"onnx_path={self.onnx_path!r} is only read with --policy.inference_backend=onnxruntime"
             )
 
     # --- what LeRobot asks of a policy config -------------------------------------------------

@@ -8,6 +8,7 @@ from the image features as an auxiliary task.
 
 import math
 from contextlib import nullcontext
+from typing import TYPE_CHECKING, Any
 
 import torch
 import torch.nn.functional as F
@@ -32,6 +33,9 @@ from lerobot_cil.policies.configuration_cil import (
 )
 from lerobot_cil.policies.processor_cil import COMMAND_KEY, neutralize_non_finite
 from lerobot_cil.policies.training_compiler import TrainingCompiler
+
+if TYPE_CHECKING:
+    from lerobot_cil.deploy.onnx_backend import OnnxRunner
 
 
 def fc_stack(in_features: int, sizes: tuple[int, ...], dropout: float) -> nn.Sequential:
@@ -180,6 +184,16 @@ class CILPolicy(PreTrainedPolicy):
         mean, std = self._dataset_speed_stats or (0.0, 1.0)
         self.register_buffer("speed_mean", torch.tensor(mean, dtype=torch.float32))
         self.register_buffer("speed_std", torch.tensor(std, dtype=torch.float32))
+        self._onnx_runner: OnnxRunner | None = None
+
+    @classmethod
+    def from_pretrained(cls, *args: Any, **kwargs: Any) -> "CILPolicy":
+        """LeRobot's loading, then the onnxruntime session when asked for: a bad model file
+        fails here, before `lerobot-rollout` connects the robot, not at the first action."""
+        policy = super().from_pretrained(*args, **kwargs)
+        if policy.config.inference_backend == "onnxruntime":
+            policy.onnx_runner()
+        return policy
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):  # type: ignore[override]
@@ -256,12 +270,28 @@ class CILPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """(B, action_dim) actions in [-1, 1]; non-finite outputs become neutral (0, 0)."""
-        self.eval()
+        if self.training:  # eval() walks every module: ~0.1 ms of a 2 ms call when done each time
+            self.eval()
+        if self.config.inference_backend == "onnxruntime":
+            return neutralize_non_finite(self.onnx_runner().run(batch))
+        return self.infer(batch)
+
+    def infer(self, batch: dict[str, Tensor]) -> Tensor:
+        """select_action's computation in torch, post-processing included: what the ONNX export traces."""
         images = self._center_images(batch)
         actions, predicted_speed = self._run_network(images, batch, self.config.resolved_inference_dtype())
         action = self.select_heads(actions, batch).float()
         action = self._post_process(action, batch, predicted_speed)
         return neutralize_non_finite(action)
+
+    def onnx_runner(self) -> "OnnxRunner":
+        """The onnxruntime session of the `onnxruntime` backend, built once: from `onnx_path`, or
+        exported from the weights as they are now (later changes to the weights do not reach it)."""
+        if self._onnx_runner is None:
+            from lerobot_cil.deploy.onnx_backend import load_runner
+
+            self._onnx_runner = load_runner(self)
+        return self._onnx_runner
 
     # --- pieces ------------------------------------------------------------------------------------
 
@@ -386,7 +416,8 @@ class BranchedCILPolicy(CILPolicy):
 
     def select_heads(self, actions: Tensor, batch: dict[str, Tensor]) -> Tensor:
         commands = self._commands(batch).to(actions.device)
-        if int(commands.max()) >= actions.shape[1]:
+        # An exported graph cannot hold this check; the onnxruntime backend makes it before each run.
+        if not torch.onnx.is_in_onnx_export() and int(commands.max()) >= actions.shape[1]:
             raise ValueError(f"command {int(commands.max())} has no branch ({actions.shape[1]} branches)")
         index = commands.view(-1, 1, 1).expand(-1, 1, actions.shape[2])
         return actions.gather(1, index).squeeze(1)
