@@ -8,7 +8,7 @@ from the image features as an auxiliary task.
 
 import math
 from contextlib import nullcontext
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -187,15 +187,6 @@ class CILPolicy(PreTrainedPolicy):
         self._onnx_runner: OnnxRunner | None = None
 
     @classmethod
-    def from_pretrained(cls, *args: Any, **kwargs: Any) -> "CILPolicy":
-        """LeRobot's loading, then the onnxruntime session when asked for: a bad model file
-        fails here, before `lerobot-rollout` connects the robot, not at the first action."""
-        policy = super().from_pretrained(*args, **kwargs)
-        if policy.config.inference_backend == "onnxruntime":
-            policy.onnx_runner()
-        return policy
-
-    @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):  # type: ignore[override]
         """A checkpoint, with a dataset given (lerobot-train's `--policy.path`): fine-tuning.
 
@@ -205,6 +196,10 @@ class CILPolicy(PreTrainedPolicy):
         CIL processors hold nothing learned, so clearing `pretrained_path` here (after the weights
         are loaded, before lerobot-train builds the processors) makes it build them afresh from
         the config, which `set_dataset_feature_metadata` updated from the new dataset.
+
+        With the onnxruntime backend the session is built here too (after the speed statistics,
+        which the graph holds), so a bad model file fails before `lerobot-rollout` connects the
+        robot, not at the first action.
         """
         policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         if policy._dataset_speed_stats is not None:
@@ -213,6 +208,8 @@ class CILPolicy(PreTrainedPolicy):
             policy.speed_std.fill_(std)
         if kwargs.get("dataset_meta") is not None:
             policy.config.pretrained_path = None
+        if policy.config.inference_backend == "onnxruntime":
+            policy.onnx_runner()
         return policy
 
     # --- architecture hooks --------------------------------------------------------------------
