@@ -41,6 +41,7 @@ def test_tiny_run_reports_every_section(tmp_path, restore_torch_threads, capsys)
             "--data_samples=4",
             "--workers=0,1",  # one spawned worker: the path lerobot-train takes, worker_init_fn included
             "--threads=1",
+            "--compile=false",  # compiling costs a minute; tests/test_training_speed.py covers it
             f"--root={tmp_path / 'datasets'}",
             f"--output={output}",
         ]
@@ -61,6 +62,11 @@ def test_tiny_run_reports_every_section(tmp_path, restore_torch_threads, capsys)
     for dtype, figures in results["train"].items():
         for key in ("loop_samples_per_s", "model_samples_per_s", "loop_step_ms", "model_step_ms"):
             assert _positive_finite(figures[key]), (dtype, key, figures[key])
+        assert figures["model_path"] == "eager"  # --compile=false: the compiled step is not timed
+        # The paper's network: about 1 GFLOP per sample forward + backward (convolutions, FCs).
+        assert 0.5e9 < figures["flops_per_sample"] < 2e9
+        if figures["peak_tflops"] is not None:
+            assert 0 < figures["peak_fraction"] < 1 and "FLOP/cycle" in figures["peak_derivation"]
         assert math.isfinite(figures["last_loss"])
         assert 0 <= figures["data_share"] <= 1
 

@@ -46,8 +46,9 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from lerobot_cil.cli import bool_flag
 from lerobot_cil.contract import CAMERA_NAMES, STATE_KEY
-from lerobot_cil.policies.precision import cpu_model_and_flags
+from lerobot_cil.policies.precision import cpu_model_and_flags, peak_flops
 
 logger = logging.getLogger(__name__)
 
@@ -84,6 +85,7 @@ class ThroughputOptions:
     # Inference.
     inference_calls: int = 200
     inference_backends: tuple[str, ...] = INFERENCE_BACKENDS
+    compile: bool = True  # time the compiled training step (the default path) next to the eager one
     onnx_threads: int | None = None  # onnxruntime's intra-op threads; None: one per physical core
     # Data pipeline.
     data_samples: int = 200  # timed random-access __getitem__ calls per variant
@@ -170,6 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
     add("--train_storage", default=defaults.train_storage, choices=STORAGES)
     add("--video_backend", default=defaults.video_backend, choices=("auto", *BACKENDS))
     add("--inference_calls", type=int, default=defaults.inference_calls)
+    add(
+        "--compile",
+        type=bool_flag,
+        default=defaults.compile,
+        help="also time the torch.compile'd training step, lerobot-train's default path (true/false)",
+    )
     add(
         "--inference_backends",
         type=_words,
@@ -418,17 +426,11 @@ def _to_float_frames(batch: dict[str, Any], camera_keys: Sequence[str]) -> dict[
 # --- sections --------------------------------------------------------------------------------------
 
 
-def bench_train(
-    options: ThroughputOptions, dtype: str, dataset: Any, video_backend: str | None, device: torch.device
-) -> dict[str, Any]:
-    bundle = build_policy(options, dtype, dataset.meta)
-    policy, preprocessor = bundle.policy, bundle.preprocessor
-    optimizer_config = bundle.config.get_optimizer_preset()
+def _train_step(policy: Any, config: Any, autocast: Callable[[], AbstractContextManager[Any]]) -> Callable:
+    """lerobot-train's update: forward under autocast, backward, clipping, optimizer step."""
+    optimizer_config = config.get_optimizer_preset()
     optimizer = optimizer_config.build(policy.get_optim_params())
     clip = optimizer_config.grad_clip_norm
-    autocast = _autocast(device, dtype)
-    camera_keys = dataset.meta.camera_keys
-    policy.train()
 
     def step(batch: dict[str, Any]) -> float:
         with autocast():
@@ -440,16 +442,81 @@ def bench_train(
         optimizer.zero_grad()
         return loss.item()  # lerobot-train logs it, which also waits for the device
 
-    # The model step alone, on one batch held in memory, while no DataLoader workers are alive.
-    batch = preprocessor(_to_float_frames(next(iter(make_loader(dataset, 0, options, device))), camera_keys))
-    batch_len = int(batch[bundle.config.camera_key].shape[0])
-    model_s = 0.0
-    for i in tqdm(range(options.warmup + options.steps), desc=f"train {dtype}: model step", unit="step"):
+    return step
+
+
+def _time_steps(step: Callable, batch: dict[str, Any], steps: int, device: torch.device, desc: str) -> float:
+    """Seconds per step, median of `steps` timed steps."""
+    times = []
+    for _ in tqdm(range(steps), desc=desc, unit="step"):
         start = time.perf_counter()
         step(batch)
         _sync(device)
-        if i >= options.warmup:
-            model_s += time.perf_counter() - start
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def training_flops_per_sample(policy: Any, batch: dict[str, Any], autocast: Callable) -> float:
+    """Forward + backward FLOPs of one sample (convolutions and matrix products), counted by
+    torch.utils.flop_counter on an eager step of the given batch."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        with autocast():
+            loss, _ = policy.forward(batch)
+        loss.backward()
+    policy.zero_grad()
+    return counter.get_total_flops() / int(
+        next(iter(v for v in batch.values() if torch.is_tensor(v))).shape[0]
+    )
+
+
+def bench_train(
+    options: ThroughputOptions, dtype: str, dataset: Any, video_backend: str | None, device: torch.device
+) -> dict[str, Any]:
+    autocast = _autocast(device, dtype)
+    camera_keys = dataset.meta.camera_keys
+    batch = None
+    figures: dict[str, Any] = {}
+    # The model step alone, on one batch held in memory, while no DataLoader workers are alive:
+    # eager first, then (the default path) compiled, its warm-up timed on its own.
+    variants = [("eager", {"compile_model": False})]
+    if options.compile:
+        variants.append(("compiled", {"compile_after_steps": 0}))
+    for label, overrides in variants:
+        bundle = build_policy(options, dtype, dataset.meta, **overrides)
+        policy, preprocessor = bundle.policy, bundle.preprocessor
+        policy.train()
+        step = _train_step(policy, bundle.config, autocast)
+        if batch is None:
+            raw = next(iter(make_loader(dataset, 0, options, device)))
+            batch = preprocessor(_to_float_frames(raw, camera_keys))
+            figures["flops_per_sample"] = training_flops_per_sample(policy, batch, autocast)
+        start = time.perf_counter()
+        for _ in range(max(1, options.warmup)):  # a compiled step compiles on its first call
+            step(batch)
+        _sync(device)
+        figures[f"{label}_warmup_s"] = time.perf_counter() - start
+        figures[f"{label}_step_ms"] = 1000 * _time_steps(
+            step, batch, options.steps, device, f"train {dtype}: {label} model step"
+        )
+        if label == "compiled" and (policy.training_network is None or policy.training_network.failed):
+            figures["compile_failed"] = True
+    batch_len = int(batch[bundle.config.camera_key].shape[0])
+    default = "compiled" if options.compile and not figures.get("compile_failed") else "eager"
+    model_s = figures[f"{default}_step_ms"] / 1000
+    peak, peak_how = peak_flops(device, dtype)
+    achieved = figures["flops_per_sample"] * batch_len / model_s
+    figures.update(
+        model_path=default,
+        model_step_ms=1000 * model_s,
+        model_samples_per_s=batch_len / model_s,
+        speedup_vs_eager=figures["eager_step_ms"] / (1000 * model_s),
+        achieved_tflops=achieved / 1e12,
+        peak_tflops=None if peak is None else peak / 1e12,
+        peak_fraction=None if peak is None else achieved / peak,
+        peak_derivation=peak_how,
+    )
     del batch
 
     # The full loop in lerobot-train's order: next batch, /255, preprocessor, update.
@@ -485,8 +552,7 @@ def bench_train(
         "loop_step_ms": 1000 * loop_s / options.steps,
         "data_ms": 1000 * data_s / options.steps,
         "data_share": data_s / loop_s,
-        "model_samples_per_s": batch_len * options.steps / model_s,
-        "model_step_ms": 1000 * model_s / options.steps,
+        **figures,
         "last_loss": loss,
     }
 
@@ -786,7 +852,11 @@ def format_report(results: dict[str, Any]) -> str:
                     "model step smp/s",
                     "loop step ms",
                     "model step ms",
+                    "eager step ms",
+                    "vs eager",
+                    "warm-up s",
                     "data wait",
+                    "of peak",
                 ],
                 [
                     [
@@ -794,13 +864,24 @@ def format_report(results: dict[str, Any]) -> str:
                         f"{r['loop_samples_per_s']:.1f}",
                         f"{r['model_samples_per_s']:.1f}",
                         f"{r['loop_step_ms']:.0f}",
-                        f"{r['model_step_ms']:.0f}",
+                        f"{r['model_step_ms']:.0f} ({r['model_path']})",
+                        f"{r['eager_step_ms']:.0f}",
+                        f"{r['speedup_vs_eager']:.2f}x",
+                        f"{r[r['model_path'] + '_warmup_s']:.1f}",
                         f"{100 * r['data_share']:.0f} %",
+                        "-" if r["peak_fraction"] is None else f"{100 * r['peak_fraction']:.1f} %",
                     ]
                     for dtype, r in results["train"].items()
                 ],
             ),
         ]
+        for dtype, r in results["train"].items():
+            parts.append(
+                f"  {dtype}: {r['flops_per_sample'] / 1e9:.2f} GFLOP per sample (forward + backward, "
+                f"torch.utils.flop_counter), {r['achieved_tflops']:.2f} TFLOP/s achieved; peak "
+                + ("not derived" if r["peak_tflops"] is None else f"{r['peak_tflops']:.2f} TFLOP/s")
+                + f" = {r['peak_derivation']}"
+            )
     if "inference" in results:
         first = next(iter(results["inference"].values()))
         torch_median = results["inference"].get("torch float32", {}).get("median_ms")

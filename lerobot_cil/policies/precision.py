@@ -42,3 +42,39 @@ def fast_bfloat16(device: str | torch.device) -> bool:
     if kind == "cpu":
         return cpu_has_fast_bfloat16()
     return False
+
+
+# Multiply-accumulates per cycle and core, times 2 for FLOPs: AMX's TMUL does a 16x32 by 32x16
+# bfloat16 tile product (8192 MACs) every 16 cycles; AVX512-BF16's VDPBF16PS 32 MACs per FMA
+# port (2 ports); AVX512 float32 FMA 16 per port (2 ports); AVX2 8 per port (2 ports).
+_FLOPS_PER_CYCLE = {"amx_bf16": 1024, "avx512_bf16": 128, "avx512f": 64, "avx2": 32}
+
+
+def _cpu_ghz() -> float | None:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "cpu MHz":
+                return float(value) / 1000
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def peak_flops(device: str | torch.device, dtype: str) -> tuple[float | None, str]:
+    """The CPU's theoretical peak FLOP/s for `dtype` and how it was derived (None off a CPU, or
+    where the clock is unknown): cores x clock x FLOPs per cycle and core of its best unit."""
+    if torch.device(device).type != "cpu":
+        return None, "no peak derived for this device"
+    import os
+
+    flags = cpu_model_and_flags()[1]
+    units = ("amx_bf16", "avx512_bf16", "avx512f", "avx2") if dtype == "bfloat16" else ("avx512f", "avx2")
+    unit = next((u for u in units if u in flags), None)
+    ghz = _cpu_ghz()
+    if unit is None or ghz is None:
+        return None, "no peak derived: unknown vector unit or clock"
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    per_cycle = _FLOPS_PER_CYCLE[unit]
+    peak = cores * ghz * 1e9 * per_cycle
+    return peak, f"{cores} cores x {ghz:.2f} GHz (cpu MHz) x {per_cycle} FLOP/cycle ({unit})"
