@@ -104,7 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max_steps", type=int, default=600, help="frames per recorded episode at most")
     parser.add_argument("--steps", type=int, default=1500, help="training steps")
     parser.add_argument("--batch_size", type=int, default=32)
-    parser.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16")
+    parser.add_argument(
+        "--dtype",
+        choices=["auto", "float32", "bfloat16"],
+        default="auto",
+        help="training precision; auto: bfloat16 where the hardware has it (AMX, AVX512-BF16, CUDA)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--num_workers", type=int, default=1)
     parser.add_argument("--episodes_per_task", type=int, default=1, help="per task and weather split")
