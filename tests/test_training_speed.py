@@ -15,7 +15,7 @@ from helpers import batch_of, build
 
 from lerobot_cil.policies import BranchedCILConfig
 from lerobot_cil.policies import configuration_cil as configuration
-from lerobot_cil.policies.training_compiler import TrainingCompiler
+from lerobot_cil.policies.training_compiler import TrainingCompiler, compiles_training
 
 # No randomness inside the step, so that two runs of it see the same computation.
 DETERMINISTIC = dict(
@@ -121,7 +121,7 @@ def test_a_failed_compile_falls_back_to_eager(monkeypatch, caplog):
 
 
 def test_inference_never_goes_through_the_compiler(dataset, monkeypatch):
-    policy, pre, _ = build(BranchedCILConfig, dataset, compile_after_steps=0)
+    policy, pre, _ = build(BranchedCILConfig, dataset, dtype="bfloat16", compile_after_steps=0)
     monkeypatch.setattr(policy.training_network, "__call__", None)  # would raise if called
     with torch.no_grad():
         policy.select_action(pre(batch_of(dataset, 2)))
@@ -142,6 +142,15 @@ def test_dtype_auto_follows_the_cpu(monkeypatch):
         BranchedCILConfig(device="cpu", dtype="float16")
     with pytest.raises(ValueError, match="compile_after_steps"):
         BranchedCILConfig(device="cpu", compile_after_steps=-1)
+
+
+def test_compiles_only_where_it_was_measured_to_pay():
+    def compiles(**overrides) -> bool:
+        return compiles_training(BranchedCILConfig(device="cpu", **overrides))
+
+    assert compiles(dtype="bfloat16")
+    assert not compiles(dtype="float32")  # inductor's float32 CPU step measured 2.7x slower
+    assert not compiles(dtype="bfloat16", compile_model=False)
 
 
 def test_fused_adam_takes_the_default_adams_steps():

@@ -484,7 +484,11 @@ def bench_train(
     if options.compile:
         variants.append(("compiled", {"compile_after_steps": 0}))
     for label, overrides in variants:
-        bundle = build_policy(options, dtype, dataset.meta, **overrides)
+        candidate = build_policy(options, dtype, dataset.meta, **overrides)
+        if label == "compiled" and candidate.policy.training_network is None:
+            figures["compile_skipped"] = f"the default path does not compile on {device.type} in {dtype}"
+            break
+        bundle = candidate
         policy, preprocessor = bundle.policy, bundle.preprocessor
         policy.train()
         step = _train_step(policy, bundle.config, autocast)
@@ -503,7 +507,7 @@ def bench_train(
         if label == "compiled" and (policy.training_network is None or policy.training_network.failed):
             figures["compile_failed"] = True
     batch_len = int(batch[bundle.config.camera_key].shape[0])
-    default = "compiled" if options.compile and not figures.get("compile_failed") else "eager"
+    default = "compiled" if "compiled_step_ms" in figures and not figures.get("compile_failed") else "eager"
     model_s = figures[f"{default}_step_ms"] / 1000
     peak, peak_how = peak_flops(device, dtype)
     achieved = figures["flops_per_sample"] * batch_len / model_s

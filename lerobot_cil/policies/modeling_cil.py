@@ -32,7 +32,7 @@ from lerobot_cil.policies.configuration_cil import (
     ConvSpec,
 )
 from lerobot_cil.policies.processor_cil import COMMAND_KEY, neutralize_non_finite
-from lerobot_cil.policies.training_compiler import TrainingCompiler
+from lerobot_cil.policies.training_compiler import TrainingCompiler, compiles_training
 
 if TYPE_CHECKING:
     from lerobot_cil.deploy.onnx_backend import OnnxRunner
@@ -168,7 +168,7 @@ class CILPolicy(PreTrainedPolicy):
         self.config: CILConfig = config
         self.network = CILNetwork(config, self.num_heads(), self.condition_dim())
         self.training_network: TrainingCompiler | None = None
-        if config.compile_model and torch.device(config.device or "cpu").type != "mps":
+        if compiles_training(config):
             self.training_network = TrainingCompiler(self.network, config.compile_after_steps)
         self.augment = PhotometricAugmentation(config.augmentation) if config.use_augmentation else None
         action_names = config.action_names or []

@@ -2,7 +2,7 @@
 
 Compiled by inductor, the network's batch norm, dropout and ReLU become a few fused kernels
 around the convolutions, forward and backward: on a 2-core CPU in bfloat16 the network's
-forward + backward at batch 120 takes about 0.8x the eager time. Compiling costs 20-70 s there,
+forward + backward at batch 120 takes about 0.8x the eager time (the whole step about 0.9x). Compiling costs 20-70 s there,
 so it waits `after_steps` training passes: smoke runs and tests never pay it, long runs amortize it.
 Only the batch size seen at compile time runs compiled (an epoch's shorter last batch runs eager
 rather than compiling again), inference always runs eager, and a failed compile (no C++ compiler,
@@ -18,6 +18,17 @@ import torch
 from torch import nn
 
 logger = logging.getLogger(__name__)
+
+
+def compiles_training(config: Any) -> bool:
+    """Whether the policy's training passes go through torch.compile: asked for (`compile_model`),
+    and where it was measured to pay. On a CPU that is bfloat16 only: compiled in float32 the
+    step measured 2.7x slower than eager (inductor's float32 convolution path), so float32 on a
+    CPU stays eager. CUDA compiles in both; Apple's mps does not."""
+    if not config.compile_model:
+        return False
+    kind = torch.device(config.device or "cpu").type
+    return kind == "cuda" or (kind == "cpu" and config.dtype == "bfloat16")
 
 
 class TrainingCompiler:
