@@ -41,6 +41,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.sim.collect",
         "record the scripted expert in the cil_town simulator as a LeRobot dataset",
     ),
+    "dagger": (
+        "lerobot_cil.sim.dagger",
+        "a policy drives in cil_town, the expert takes over off the lane: corrections as a dataset",
+    ),
+    "dagger-round": (
+        "lerobot_cil.dagger_round",
+        "one DAgger round: benchmark, corrections, aggregate, lerobot-train --policy.path, benchmark",
+    ),
     "benchmark": (
         "lerobot_cil.sim.benchmark",
         "CoRL2017-style driving benchmark in cil_town (a policy or --expert)",
@@ -64,6 +72,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "frame-server": (
         "lerobot_cil.truck.frame_server",
         "serve video files or a test pattern as LeRobot zmq cameras",
+    ),
+    "truck-corrections": (
+        "lerobot_cil.truck.corrections",
+        "a truck rollout as training data: the driver's sticks as action on takeover frames",
     ),
     "truck-check": (
         "lerobot_cil.truck.preflight",

@@ -196,21 +196,33 @@ def test_lerobot_teleoperate_relays_the_sticks(truck):
     assert wait_until(lambda: rover.overridden() == [], 1.0)
 
 
-def test_lerobot_rollout_drives_with_a_cil_policy(truck, recorded, tmp_path):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+def untrained_policy(dataset, path: Path) -> Path:
+    """A cil_branched checkpoint (random weights) for `dataset`'s layout, as lerobot-train saves one."""
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
     from lerobot_cil.policies import BranchedCILConfig
 
+    config = BranchedCILConfig(device="cpu")
+    policy = make_policy(config, ds_meta=dataset.meta)
+    pre, post = make_pre_post_processors(config, dataset_stats=dataset.meta.stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(path)
+    return path
+
+
+def rollout_command(args: list[str]) -> list[str]:
+    if PLAIN:
+        return [str(BIN / "lerobot-rollout"), *args]
+    main = "import lerobot_cil.truck; from lerobot.scripts.lerobot_rollout import main; main()"
+    return [sys.executable, "-c", main, *args]
+
+
+def test_lerobot_rollout_drives_with_a_cil_policy(truck, recorded, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     rover, frames = truck
     root, _ = recorded
-    ds = LeRobotDataset("local/truck_drive", root=root)
-    config = BranchedCILConfig(device="cpu")
-    policy = make_policy(config, ds_meta=ds.meta)
-    pre, post = make_pre_post_processors(config, dataset_stats=ds.meta.stats)
-    checkpoint = tmp_path / "policy"
-    for part in (policy, pre, post):
-        part.save_pretrained(checkpoint)
+    checkpoint = untrained_policy(LeRobotDataset("local/truck_drive", root=root), tmp_path / "policy")
     args = [
         "--strategy.type=base",
         f"--policy.path={checkpoint}",
@@ -222,11 +234,7 @@ def test_lerobot_rollout_drives_with_a_cil_policy(truck, recorded, tmp_path):
         "--play_sounds=false",
         "--return_to_initial_position=false",
     ]
-    if PLAIN:
-        cmd = [str(BIN / "lerobot-rollout"), *args]
-    else:
-        main = "import lerobot_cil.truck; from lerobot.scripts.lerobot_rollout import main; main()"
-        cmd = [sys.executable, "-c", main, *args]
+    cmd = rollout_command(args)
     DRIVER["hands_on"] = False  # the policy drives; the driver watches
     start = len(rover.received)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
@@ -251,3 +259,112 @@ def test_lerobot_rollout_drives_with_a_cil_policy(truck, recorded, tmp_path):
     assert "driver takeover #1: the companion stops driving" in output, output[-4000:]
     assert "overrides released" in output
     assert rover.overridden() == []
+
+
+def test_rollout_takeover_frames_become_the_drivers_corrections(truck, recorded, tmp_path):
+    """`lerobot-rollout --dataset.*` with `--robot.record_sticks=true`; the driver takes over
+    mid-drive; `lerobot-cil truck-corrections` turns the frames the sticks drove into training
+    data (here without the stick columns, which LeRobot's aggregation then joins with the
+    module's `lerobot-record` drive, recorded without them)."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_cil.synthetic import write_command_following_dataset
+    from lerobot_cil.truck.corrections import relabel
+    from lerobot_cil.truck.traxxas import STICK_COLUMNS, TAKEOVER_COLUMN
+
+    rover, frames = truck
+    drive_root, _ = recorded
+    drive = LeRobotDataset("local/truck_drive", root=drive_root)
+    # A policy with the rollout's state layout: the recording's columns and the two stick columns.
+    names = drive.meta.features["observation.state"]["names"]
+    layout = write_command_following_dataset(
+        tmp_path / "layout",
+        episodes=1,
+        frames_per_episode=4,
+        use_videos=False,
+        extra_state=(*names[2:], *STICK_COLUMNS),
+    )
+    checkpoint = untrained_policy(layout, tmp_path / "policy")
+    rollout = tmp_path / "rollout"
+    args = [
+        "--strategy.type=episodic",
+        "--strategy.reset_to_initial_position=false",
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        *robot_args(rover, frames),
+        "--robot.record_sticks=true",
+        "--robot.watchdog_s=2.0",
+        "--dataset.repo_id=local/rollout_takeover",
+        f"--dataset.root={rollout}",
+        "--dataset.num_episodes=1",
+        "--dataset.episode_time_s=5",
+        "--dataset.reset_time_s=0",
+        "--dataset.fps=15",
+        "--dataset.single_task=drive",
+        "--dataset.push_to_hub=false",
+        "--dataset.streaming_encoding=false",
+        "--fps=15",
+        "--play_sounds=false",
+        "--return_to_initial_position=false",
+    ]
+    cmd = rollout_command(args)
+    DRIVER["hands_on"] = False
+    start = len(rover.received)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    try:
+        driving = lambda: [r for r in rover.received[start:] if r.values[0] not in (0, 65535)]  # noqa: E731
+        assert wait_until(lambda: len(driving()) > 15 or proc.poll() is not None, 90, 0.1)
+        DRIVER["hands_on"] = True  # the driver takes over for the rest of the episode
+        output = proc.communicate(timeout=90)[0]
+    finally:
+        DRIVER["hands_on"] = True
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, output[-4000:]
+    source = LeRobotDataset("local/rollout_takeover", root=rollout)
+    state_names = source.meta.features["observation.state"]["names"]
+    state = np.stack([source[i]["observation.state"].numpy() for i in range(len(source))])
+    recorded_action = np.stack([source[i]["action"].numpy() for i in range(len(source))])
+    human = state[:, state_names.index(TAKEOVER_COLUMN)] > 0.5
+    assert human.any() and (~human).any(), "the rollout must hold policy frames and takeover frames"
+    sticks = state[:, [state_names.index(c) for c in STICK_COLUMNS]]
+    assert np.ptp(sticks[human, 0]) > 0.3  # the weaving steering stick is in the recording
+    assert not np.allclose(recorded_action[human], sticks[human], atol=1e-3)  # stock: the policy's
+
+    counts = relabel(
+        rollout,
+        "local/rollout_takeover",
+        tmp_path / "corrections",
+        "local/truck_corrections",
+        drop_sticks=True,
+    )
+    assert counts["takeover_frames"] == human.sum() and counts["episodes"] == 1
+    corrections = LeRobotDataset("local/truck_corrections", root=tmp_path / "corrections")
+    action = np.stack([corrections[i]["action"].numpy() for i in range(len(corrections))])
+    np.testing.assert_allclose(action, sticks[human], atol=1e-6)  # the driver's sticks
+    assert all(
+        corrections[i]["observation.state"][names.index(TAKEOVER_COLUMN)] == 1
+        for i in range(len(corrections))
+    )
+    assert corrections.meta.features["observation.state"]["names"] == names
+    # The features of a lerobot-record drive of the same truck: the union is one training set.
+    aggregate_datasets(
+        ["local/truck_drive", "local/truck_corrections"],
+        "local/truck_union",
+        roots=[drive_root, tmp_path / "corrections"],
+        aggr_root=tmp_path / "union",
+    )
+    union = LeRobotDataset("local/truck_union", root=tmp_path / "union")
+    assert union.meta.total_frames == drive.meta.total_frames + len(corrections)
+
+    everything = relabel(
+        rollout, "local/rollout_takeover", tmp_path / "all", "local/truck_all", record_autonomous=True
+    )
+    assert everything["episodes"] == 1
+    kept = LeRobotDataset("local/truck_all", root=tmp_path / "all")
+    assert kept.meta.features == source.meta.features  # the rollout's layout, sticks and all
+    action = np.stack([kept[i]["action"].numpy() for i in range(len(kept))])
+    np.testing.assert_allclose(action[~human], recorded_action[~human], atol=1e-6)  # the policy's
+    np.testing.assert_allclose(action[human], sticks[human], atol=1e-6)

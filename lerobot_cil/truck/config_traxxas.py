@@ -151,6 +151,11 @@ class TraxxasRobotConfig(RobotConfig):
     # driver or the radio). Keep the same value for recording and deployment: the state's
     # columns must match the policy's.
     diagnostics_in_state: bool = True
+    # Also the driver's sticks (`stick_steering.pos`, `stick_throttle.pos`, read from RC_CHANNELS;
+    # 0 without a fresh radio), for `lerobot-cil truck-corrections`: stock `lerobot-rollout`
+    # records the policy's action on every frame, so the sticks that drove during a takeover are
+    # known only from these columns. For rollouts that collect corrections, not for training.
+    record_sticks: bool = False
 
     def link_settings(self) -> dict[str, float | str]:
         """The MavlinkLink keywords (identity and rates) these settings ask for."""

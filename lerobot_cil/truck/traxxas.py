@@ -42,6 +42,7 @@ logger = logging.getLogger(__name__)
 
 NOISE_COLUMN = "steering_noise.pos"
 TAKEOVER_COLUMN = "takeover.pos"
+STICK_COLUMNS = ("stick_steering.pos", "stick_throttle.pos")  # the driver's sticks (record_sticks)
 TELEMETRY_MAX_AGE_S = 1.0  # older speed readings are not used
 ENGAGE_SWITCH_UP_US = 1700  # a 2-position switch reads ~1000/2000 µs; anything in between is not "up"
 MOVING_THROTTLE = 0.1  # |throttle input| beyond this (past any ESC deadband) moves the truck...
@@ -235,6 +236,8 @@ class TraxxasRobot(Robot):
         names = [SPEED_COLUMN, COMMAND_COLUMN]
         if self.config.diagnostics_in_state:
             names += [NOISE_COLUMN, TAKEOVER_COLUMN, HEADING_COLUMN]
+        if self.config.record_sticks:
+            names += list(STICK_COLUMNS)
         return dict.fromkeys(names, float)
 
     @cached_property
@@ -677,6 +680,8 @@ class TraxxasRobot(Robot):
             obs[NOISE_COLUMN] = 0.0 if hands_off else float(self._noise_value)  # noise the truck gets
             obs[TAKEOVER_COLUMN] = 1.0 if hands_off else 0.0
             obs[HEADING_COLUMN] = self._heading(state, now)
+        if self.config.record_sticks:
+            obs.update(zip(STICK_COLUMNS, self._sticks(state, now), strict=True))
         for name, cam in self.cameras.items():
             try:
                 obs[name] = cam.read_latest(max_age_ms=self.config.camera_max_age_ms)
@@ -689,6 +694,17 @@ class TraxxasRobot(Robot):
                     f"overrides released"
                 ) from e
         return obs
+
+    def _sticks(self, state: VehicleState, now: float) -> tuple[float, float]:
+        """The driver's sticks in [-1, 1]; neutral when the radio is not fresh (nobody drives)."""
+        cfg, ch = self.config, self.config.channels
+        if not (self._fresh(state.rc_at, now) and self._radio_fault(state, now) is None):
+            return 0.0, 0.0
+        rc = state.rc_channels
+        return (
+            cfg.stick_steering_pwm.from_pwm(rc[ch.stick_steering - 1]),
+            cfg.stick_throttle_pwm.from_pwm(rc[ch.stick_throttle - 1]),
+        )
 
     def _speed(self, state: VehicleState, now: float) -> float:
         source = self.config.speed_source

@@ -1,0 +1,228 @@
+"""`lerobot-cil dagger`: a trained policy drives in cil_town and the scripted expert takes over
+when it leaves its lane; the takeovers are recorded as training data (HG-DAgger).
+
+    lerobot-cil dagger --policy.path=outputs/train/.../pretrained_model \
+        --base_root=data/cil_town1 --root=data/cil_town1_corrections \
+        --town=town1 --episodes_per_task=2 --tasks=one_turn,navigation --seed=0
+
+The routes are the benchmark's (`benchmark_plan`: the same `--seed`, tasks and weathers give the
+same start-goal poses as `lerobot-cil benchmark`). A takeover starts when the car is more than
+`--max_lateral_m` from its lane centre or has any of its body on the opposite lane or off the
+road, and lasts until it has been back in lane for `--hold_s`.
+
+HG-DAgger, not classic DAgger: only the takeover frames carry the expert's action, as on the
+truck, where only the driver's corrections are known. By default only those are recorded, each
+takeover its own episode, in exactly the features of `--base_root` (a `lerobot-cil collect`
+dataset; extra columns such as `noise.steering` are 0), so that LeRobot's `aggregate_datasets`
+can join the two into one training set. `--record_autonomous=true` records every frame instead,
+with `intervention` (contract.INTERVENTION_COLUMN) added to `observation.state`: 1 where the
+expert drove (its action), 0 where the policy drove (the policy's action). That dataset is for
+`lerobot-cil drive-report` and inspection, not for training: its autonomous labels are the
+policy's own, and it cannot be aggregated with the base.
+"""
+
+import argparse
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_cil.cli import add_bool_flag
+from lerobot_cil.contract import ACTION_KEY, IMAGE_KEY_PREFIX, INTERVENTION_COLUMN, STATE_KEY
+from lerobot_cil.dataset import create_dataset
+from lerobot_cil.sim.agents import ExpertAgent
+from lerobot_cil.sim.infractions import check
+from lerobot_cil.sim.tasks import TASKS
+from lerobot_cil.sim.world import Simulation
+
+TASK_TEXT = "drive to the goal, following the navigation commands"  # the same text as collect's
+
+
+@dataclass(frozen=True)
+class TakeoverRule:
+    max_lateral_m: float = 1.0  # from the lane centre (the planned route)
+    hold_s: float = 2.0  # the expert keeps driving this long once the car is back in lane
+
+    def off_lane(self, sim: Simulation) -> bool:
+        position = sim.ego.state.position
+        centre = sim.route.path.points[sim.progress.index]
+        lateral = math.hypot(position[0] - centre[0], position[1] - centre[1])
+        now = check(sim.town, sim.ego)
+        return lateral > self.max_lateral_m or now.opposite_share > 0.0 or now.sidewalk_share > 0.0
+
+
+class CorrectionRecorder:
+    """Writes frames into a dataset with the base dataset's features; one episode per takeover
+    (corrections only) or per route (`record_autonomous`)."""
+
+    def __init__(self, base_root: Path, root: Path, repo_id: str, record_autonomous: bool):
+        from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+        from lerobot.utils.constants import DEFAULT_FEATURES
+
+        base = LeRobotDatasetMetadata(repo_id, root=base_root)
+        features = {k: dict(v) for k, v in base.features.items() if k not in DEFAULT_FEATURES}
+        self.state_names = tuple(features[STATE_KEY]["names"])
+        self.cameras = tuple(
+            k.removeprefix(IMAGE_KEY_PREFIX) for k in features if k.startswith(IMAGE_KEY_PREFIX)
+        )
+        self.record_autonomous = record_autonomous
+        if record_autonomous:
+            names = [*self.state_names, INTERVENTION_COLUMN]
+            features[STATE_KEY] = {**features[STATE_KEY], "shape": (len(names),), "names": names}
+        # Columns the simulator does not drive here (e.g. collect's `noise.steering`): zeros.
+        self.zeros = {
+            k: np.zeros(v["shape"], dtype=v["dtype"])
+            for k, v in features.items()
+            if k not in (STATE_KEY, ACTION_KEY) and not k.startswith(IMAGE_KEY_PREFIX)
+        }
+        use_videos = any(v["dtype"] == "video" for v in features.values())
+        self.dataset = create_dataset(repo_id, root, base.fps, features, base.robot_type, use_videos)
+        self.pending = 0
+        self.frames = {"intervention": 0, "autonomous": 0}
+        self.takeovers = 0
+
+    def add(self, sim: Simulation, action: tuple[float, float], intervention: bool) -> None:
+        self.frames["intervention" if intervention else "autonomous"] += 1
+        if not (intervention or self.record_autonomous):
+            self.end_episode()  # a correction ends where the policy drives again
+            return
+        state = sim.state(self.state_names)
+        if self.record_autonomous:
+            state = np.append(state, np.float32(intervention))
+        frame = {f"{IMAGE_KEY_PREFIX}{c}": sim.frames[c] for c in self.cameras}
+        frame.update({STATE_KEY: state, ACTION_KEY: np.asarray(action, dtype=np.float32), "task": TASK_TEXT})
+        self.dataset.add_frame({**frame, **self.zeros})
+        self.pending += 1
+
+    def end_episode(self) -> None:
+        if self.pending:
+            self.dataset.save_episode()
+            self.pending = 0
+
+    def finalize(self) -> None:
+        self.end_episode()
+        self.dataset.finalize()
+
+
+class TakeoverAgent:
+    """The policy drives; the expert (the scripted 'driver') watches and takes over per the rule.
+    Drives through the benchmark's `run_episode` like any agent, recording as it goes."""
+
+    def __init__(self, policy, rule: TakeoverRule, recorder: CorrectionRecorder):
+        self.policy, self.rule, self.recorder = policy, rule, recorder
+        self.expert = ExpertAgent()
+        self.name = f"{policy.name} + expert takeovers"
+        self.cameras = tuple(dict.fromkeys((*policy.cameras, *recorder.cameras)))
+        self._hold = 0
+        self._hold_steps = 1
+
+    def reset(self, sim: Simulation) -> None:
+        self.recorder.end_episode()  # the previous route's last frames
+        self.policy.reset(sim)
+        self.expert.reset(sim)
+        self._hold, self._hold_steps = 0, max(1, round(self.rule.hold_s * sim.fps))
+
+    def act(self, sim: Simulation) -> tuple[float, float]:
+        expert = self.expert.act(sim)  # every step: the expert tracks its progress along the route
+        if self.rule.off_lane(sim):
+            if self._hold == 0:
+                self.recorder.takeovers += 1
+            self._hold = self._hold_steps
+        elif self._hold:
+            self._hold -= 1
+        action = expert if self._hold else self.policy.act(sim)
+        self.recorder.add(sim, action, bool(self._hold))
+        return action
+
+
+def collect_corrections(
+    policy,
+    base_root: Path,
+    root: Path,
+    town: str,
+    episodes_per_task: int,
+    seed: int,
+    tasks: tuple[str, ...],
+    splits: tuple[str, ...] = ("train",),
+    rule: TakeoverRule = TakeoverRule(),
+    repo_id: str = "local/cil_corrections",
+    record_autonomous: bool = False,
+    route_transform=None,
+) -> dict:
+    """Drives the benchmark's routes with takeovers; returns totals (success here is with the
+    expert's help, not the policy's). `route_transform` as in `benchmark` (shorter routes)."""
+    from lerobot_cil.sim.benchmark import benchmark
+
+    recorder = CorrectionRecorder(Path(base_root), Path(root), repo_id, record_autonomous)
+    agent = TakeoverAgent(policy, rule, recorder)
+    try:
+        episodes = benchmark(
+            town,
+            agent,
+            episodes_per_task,
+            seed,
+            splits,
+            tasks,
+            route_transform=route_transform,
+            desc="DAgger corrections",
+        )
+    finally:
+        recorder.finalize()
+    return {
+        "episodes": len(episodes),
+        "success_with_takeovers": sum(e.success for e in episodes),
+        "takeovers": recorder.takeovers,
+        **{f"{k}_frames": v for k, v in recorder.frames.items()},
+        "recorded_episodes": recorder.dataset.meta.total_episodes,
+    }
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="lerobot-cil dagger", description=__doc__.split("\n")[0])
+    parser.add_argument("--policy.path", dest="policy_path", required=True)
+    parser.add_argument("--base_root", required=True, help="the dataset the policy was trained on")
+    parser.add_argument("--root", required=True, help="new dataset directory for the corrections")
+    parser.add_argument("--repo_id", default="local/cil_corrections")
+    parser.add_argument("--town", default="town1")
+    parser.add_argument("--episodes_per_task", type=int, default=2)
+    parser.add_argument("--tasks", default="one_turn,navigation")
+    parser.add_argument("--weathers", default="train")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max_lateral_m", type=float, default=TakeoverRule.max_lateral_m)
+    parser.add_argument("--hold_s", type=float, default=TakeoverRule.hold_s)
+    add_bool_flag(parser, "--record_autonomous", "record every frame, with an intervention state column")
+    args = parser.parse_args(argv)
+    args.task_list = tuple(t for t in args.tasks.split(",") if t)
+    if any(t not in TASKS for t in args.task_list):
+        parser.error(f"--tasks must be chosen from {', '.join(TASKS)}")
+    args.split_list = tuple(s for s in args.weathers.split(",") if s)
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lerobot_cil.sim.agents import PolicyAgent
+
+    args = parse_args(argv)
+    totals = collect_corrections(
+        PolicyAgent(args.policy_path),
+        Path(args.base_root),
+        Path(args.root),
+        args.town,
+        args.episodes_per_task,
+        args.seed,
+        args.task_list,
+        args.split_list,
+        TakeoverRule(args.max_lateral_m, args.hold_s),
+        args.repo_id,
+        args.record_autonomous,
+    )
+    print(
+        f"{totals['takeovers']} takeovers on {totals['episodes']} routes: {totals['intervention_frames']} "
+        f"expert frames, {totals['autonomous_frames']} policy frames; wrote {args.root}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
