@@ -114,3 +114,37 @@ def test_record_autonomous_marks_who_drove(base_dataset, tmp_path):
     assert np.allclose(action[~human], [STEER, 0.5])  # the policy's own action where it drove
     assert not np.isclose(action[human, 0], STEER).any()  # the expert's where it took over
     assert info["total_episodes"] == totals["episodes"]  # one episode per route
+
+
+@pytest.mark.slow
+def test_one_round_fine_tunes_on_the_union_with_lerobot_train(base_dataset, tmp_path):
+    """`lerobot-cil dagger-round` end to end: the real lerobot-train twice, the real benchmark."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from test_lerobot_train import lerobot_train
+
+    from lerobot_cil import dagger_round
+
+    lerobot_train(
+        "--policy.type=cil_branched",
+        "--dataset.repo_id=local/base",
+        f"--dataset.root={base_dataset}",
+        "--steps=2",
+        "--batch_size=4",
+        "--save_freq=2",
+        output_dir=tmp_path / "first",
+    )
+    first = tmp_path / "first" / "checkpoints" / "last" / "pretrained_model"
+    out = tmp_path / "round"
+    argv = [f"--policy.path={first}", f"--dataset.root={base_dataset}", "--dataset.repo_id=local/base"]
+    argv += [f"--output={out}", "--tasks=straight", "--episodes_per_task=1", "--steps=2", "--batch_size=4"]
+    # A 2-step policy may just stand in its lane and never be taken over; a negative threshold
+    # makes every frame a takeover (the rule itself is tested above): this tests the loop.
+    assert dagger_round.main([*argv, "--num_workers=0", "--max_lateral_m=-1"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 4 and summary["corrections"]["recorded_episodes"] > 0
+    union = LeRobotDataset(dagger_round.UNION_REPO, root=out / "union")
+    assert union.meta.total_episodes == 1 + summary["corrections"]["recorded_episodes"]
+    assert Path(summary["checkpoint"], "model.safetensors").is_file()
+    before, after = (json.loads((out / f"{n}.json").read_text()) for n in ("before", "after"))
+    assert [e["route_id"] for e in before["episodes"]] == [e["route_id"] for e in after["episodes"]]
+    assert after["settings"]["agent"] == summary["checkpoint"]
