@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from lerobot_cil.contract import ACTION_KEY, INTERVENTION_COLUMN, STATE_KEY
+from lerobot_cil.drive_report import report
 from lerobot_cil.reproduce import shorten
 from lerobot_cil.sim.collect import CollectSettings, collect
 from lerobot_cil.sim.dagger import TakeoverRule, collect_corrections
@@ -114,6 +115,10 @@ def test_record_autonomous_marks_who_drove(base_dataset, tmp_path):
     assert np.allclose(action[~human], [STEER, 0.5])  # the policy's own action where it drove
     assert not np.isclose(action[human, 0], STEER).any()  # the expert's where it took over
     assert info["total_episodes"] == totals["episodes"]  # one episode per route
+    # The truck's drive report reads the column: one intervention per takeover.
+    result = report(tmp_path / "all", tmp_path / "report")
+    assert result["intervention_column"] == INTERVENTION_COLUMN
+    assert result["overall"]["interventions"] == totals["takeovers"]
 
 
 @pytest.mark.slow
