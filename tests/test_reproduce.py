@@ -227,7 +227,7 @@ def test_the_benchmark_command_drives_a_goal_conditional_checkpoint(tiny_run, tm
     checkpoint = reproduce.checkpoint_of(tiny_run / "train" / "goal_conditional")
     agent = PolicyAgent(str(checkpoint))
     assert agent.state_names == ("speed.vel", "command.pos", *GOAL_COLUMNS)
-    assert agent.policy.config.dtype == "float32"  # batch-1 inference in float32 by default
+    assert agent.policy.config.resolved_inference_dtype() == "float32"  # batch-1 inference in float32
     output = tmp_path / "goal.json"
     argv = [f"--policy.path={checkpoint}", "--town=town1", "--tasks=straight", "--weathers=test"]
     assert benchmark.main([*argv, "--episodes_per_task=1", f"--output={output}"]) == 0

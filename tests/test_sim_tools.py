@@ -257,6 +257,10 @@ def test_collect_with_workers_makes_the_same_dataset(tmp_path):
         a = torch.stack([one[i][key] for i in range(len(one))])
         b = torch.stack([two[i][key] for i in range(len(two))])
         assert torch.equal(a, b), key
-    for camera in ("center", "left", "right"):  # the same video, decoded
+    # The same frames, encoded to lossy AV1 by separate processes and decoded: the encodes agree
+    # to well within a grey level on average (a CI run once saw a single pixel more than 2 grey
+    # levels apart, so the check is on the mean), on every frame and camera.
+    for camera in ("center", "left", "right"):
         key = f"observation.images.{camera}"
-        assert torch.allclose(one[7][key], two[7][key], atol=2 / 255)
+        for i in range(len(one)):
+            assert (one[i][key] - two[i][key]).abs().mean() < 1 / 255, (camera, i)

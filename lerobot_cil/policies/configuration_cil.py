@@ -141,7 +141,7 @@ class CILConfig(PreTrainedConfig):
     # AMX or AVX512-BF16) and float32 elsewhere; the saved config records which.
     dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     # Inference (select_action): "auto" is float32 on a CPU, where batch-1 bfloat16 autocast is
-    # about 1.4x slower (casting the weights costs more than it saves), and `dtype` elsewhere.
+    # slower (8.4 vs 11.5 ms measured; casting the weights costs more than it saves), `dtype` elsewhere.
     inference_dtype: Literal["auto", "float32", "bfloat16"] = "auto"
     channels_last: bool = True
     # torch.compile the network's training passes after this many eager ones (inference stays

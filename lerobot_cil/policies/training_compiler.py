@@ -2,8 +2,9 @@
 
 Compiled by inductor, the network's batch norm, dropout and ReLU become a few fused kernels
 around the convolutions, forward and backward: on a 2-core CPU in bfloat16 the network's
-forward + backward at batch 120 takes about 0.8x the eager time (the whole step about 0.9x). Compiling costs 20-70 s there,
-so it waits `after_steps` training passes: smoke runs and tests never pay it, long runs amortize it.
+forward + backward at batch 120 takes about 0.8x the eager time (the whole step about 0.9x).
+Compiling costs 20-30 s there with a warm inductor cache (about 60 s cold), so it waits
+`after_steps` training passes: smoke runs and tests never pay it, long runs amortize it.
 Only the batch size seen at compile time runs compiled (an epoch's shorter last batch runs eager
 rather than compiling again), inference always runs eager, and a failed compile (no C++ compiler,
 say) falls back to eager with a warning instead of stopping the training.
