@@ -261,3 +261,12 @@ def test_export_fails_on_parity_and_writes_nothing(exported, tmp_path, monkeypat
     assert export_cli.main([f"--policy.path={ckpt}", f"--output={out}", "--samples=8"]) == 1
     assert "parity check FAILED" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_export_with_a_wrong_policy_path_says_so_without_a_traceback(tmp_path, capsys):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)  # a training output folder, not a pretrained_model
+    assert export_cli.main([f"--policy.path={run}", f"--output={tmp_path / 'onnx'}"]) == 2
+    err = capsys.readouterr().err
+    assert "no config.json" in err and "checkpoints/last/pretrained_model" in err
+    assert "Traceback" not in err and not (tmp_path / "onnx").exists()

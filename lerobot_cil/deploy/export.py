@@ -107,7 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_cil.deploy.onnx_backend import ONNX_FILE, ParityError, export, metadata_path
 
     args, overrides = parse_args(argv)
-    policy, preprocessor = load_policy(args.policy_path, args.device, overrides)
+    try:
+        policy, preprocessor = load_policy(args.policy_path, args.device, overrides)
+    except FileNotFoundError as error:  # a wrong --policy.path: the message, not a traceback
+        hint = ""
+        if (Path(args.policy_path) / "checkpoints").is_dir():
+            hint = f" (a training run: try {Path(args.policy_path) / 'checkpoints/last/pretrained_model'})"
+        print(f"lerobot-cil export: {error}{hint}", file=sys.stderr)
+        return 2
     recorded = None
     if args.repo_id is not None:
         recorded = recorded_batches(policy, preprocessor, args.repo_id, args.root, args.dataset_samples)
