@@ -478,6 +478,16 @@ def bench_train(
     camera_keys = dataset.meta.camera_keys
     batch = None
     figures: dict[str, Any] = {}
+    if options.steps < 5 or options.warmup < 2:
+        # The first eager steps pay oneDNN's kernel selection and allocator growth; with so few,
+        # the eager median (and the compiled-vs-eager ratio) measures start-up, not the step.
+        logger.warning(
+            "train %s: --steps=%d --warmup=%d are too few for a steady training step; "
+            "use --steps=10 --warmup=2 or more for figures to compare",
+            dtype,
+            options.steps,
+            options.warmup,
+        )
     # The model step alone, on one batch held in memory, while no DataLoader workers are alive:
     # eager first, then (the default path) compiled, its warm-up timed on its own.
     variants = [("eager", {"compile_model": False})]

@@ -27,7 +27,12 @@ BATCH = 16  # observations per parity batch
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
     from lerobot_cil.deploy.onnx_backend import PARITY_TOLERANCE
 
-    parser = argparse.ArgumentParser(prog="lerobot-cil export", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="lerobot-cil export",
+        description=__doc__.split("\n")[0],
+        epilog="Any other --policy.<field>=<value> (e.g. --policy.max_speed=8) overrides the checkpoint's "
+        "setting before export; pass the same flags to lerobot-rollout.",
+    )
     parser.add_argument("--policy.path", dest="policy_path", required=True, help="a pretrained_model folder")
     parser.add_argument("--output", type=Path, required=True, help="folder for model.onnx and model.json")
     parser.add_argument("--policy.device", dest="device", default="cpu", help="where the torch policy runs")
