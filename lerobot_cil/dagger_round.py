@@ -17,12 +17,10 @@ carries over. Every stage writes under `--output` and is redone only when its ou
 
 import argparse
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
+from lerobot_cil.lerobot_train import run_lerobot_train, short_run_command
 from lerobot_cil.sim.dagger import TakeoverRule, collect_corrections
 
 CORRECTIONS_REPO = "local/cil_corrections"
@@ -60,21 +58,17 @@ def fine_tune(args: argparse.Namespace, dataset: Path, output: Path) -> Path:
     if checkpoint.exists():
         return checkpoint
     shutil.rmtree(output, ignore_errors=True)
-    command = [
-        str(Path(sys.executable).with_name("lerobot-train")),
-        f"--policy.path={args.policy_path}",
-        f"--dataset.repo_id={UNION_REPO}",
-        f"--dataset.root={dataset}",
-        f"--output_dir={output}",
-        f"--steps={args.steps}",
-        f"--batch_size={args.batch_size}",
-        f"--save_freq={args.steps}",
-        f"--log_freq={max(1, args.steps // 10)}",
-        f"--num_workers={args.num_workers}",
-        "--wandb.enable=false",
-    ]
-    print("[dagger-round] $ " + " ".join(command), flush=True)
-    subprocess.run(command, check=True, env={**os.environ, "WANDB_MODE": "disabled"})
+    command = short_run_command(
+        [f"--policy.path={args.policy_path}"],
+        UNION_REPO,
+        dataset,
+        output,
+        args.steps,
+        args.batch_size,
+        args.num_workers,
+        log_points=10,
+    )
+    run_lerobot_train(command, "dagger-round")
     return checkpoint
 
 

@@ -15,13 +15,11 @@ smoke-scale run, not a result: `lerobot-cil reproduce` is the experiment.
 
 import argparse
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 from lerobot_cil.cli import add_bool_flag
+from lerobot_cil.lerobot_train import run_lerobot_train, short_run_command
 from lerobot_cil.reproduce import SHORT_RUN_DROPOUT
 
 REPO_ID = "local/cil_demo_town1"
@@ -54,26 +52,14 @@ def train(args: argparse.Namespace, root: Path, output: Path) -> Path:
         print(f"[demo] reusing {checkpoint}")
         return checkpoint
     shutil.rmtree(output, ignore_errors=True)
-    command = [
-        str(Path(sys.executable).with_name("lerobot-train")),
-        "--policy.type=cil_branched",
-        f"--policy.dtype={args.dtype}",
-        f"--policy.device={args.device}",
-        f"--dataset.repo_id={REPO_ID}",
-        f"--dataset.root={root}",
-        f"--output_dir={output}",
-        f"--steps={args.steps}",
-        f"--batch_size={args.batch_size}",
-        f"--save_freq={args.steps}",
-        f"--log_freq={max(1, args.steps // 20)}",
-        f"--num_workers={args.num_workers}",
-        "--wandb.enable=false",
-        # The paper's dropout is made for 100k+ steps; at 1,500 it keeps the model from learning
-        # to drive (recipes/RESULTS.md), so the demo trains with the quick profile's.
-        *(() if args.paper_dropout else SHORT_RUN_DROPOUT),
-    ]
-    print("[demo] $ " + " ".join(command), flush=True)
-    subprocess.run(command, check=True, env={**os.environ, "WANDB_MODE": "disabled"})
+    policy = ["--policy.type=cil_branched", f"--policy.dtype={args.dtype}", f"--policy.device={args.device}"]
+    command = short_run_command(
+        policy, REPO_ID, root, output, args.steps, args.batch_size, args.num_workers, log_points=20
+    )
+    # The paper's dropout is made for 100k+ steps; at 1,500 it keeps the model from learning
+    # to drive (recipes/RESULTS.md), so the demo trains with the quick profile's.
+    command += [] if args.paper_dropout else list(SHORT_RUN_DROPOUT)
+    run_lerobot_train(command, "demo")
     return checkpoint
 
 

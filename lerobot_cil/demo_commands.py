@@ -9,10 +9,7 @@
 
 import argparse
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +17,7 @@ import torch
 
 from lerobot_cil.cli import add_bool_flag
 from lerobot_cil.contract import COMMAND_NAMES
+from lerobot_cil.lerobot_train import run_lerobot_train, short_run_command
 from lerobot_cil.synthetic import (
     expert_action,
     observation_batch,
@@ -40,28 +38,27 @@ def train(name: str, dataset_root: Path, output: Path, args: argparse.Namespace)
         print(f"[demo] reusing {checkpoint}")
         return checkpoint
     shutil.rmtree(output / "train" / name, ignore_errors=True)
-    command = [
-        str(Path(sys.executable).with_name("lerobot-train")),
+    policy = [
         *MODELS[name],
-        f"--dataset.repo_id={REPO_ID}",
-        f"--dataset.root={dataset_root}",
-        f"--output_dir={output / 'train' / name}",
-        f"--steps={args.steps}",
-        f"--batch_size={args.batch_size}",
-        f"--save_freq={args.steps}",
-        f"--log_freq={max(1, args.steps // 10)}",
         f"--policy.dtype={args.dtype}",
         f"--policy.device={args.device}",
         f"--policy.optimizer_lr={args.lr}",
-        f"--num_workers={args.num_workers}",
-        "--wandb.enable=false",
         # Tiny data, few steps: lighter regularisation than the paper's so it fits in minutes.
         "--policy.conv_dropout=0.0",
         "--policy.fc_dropout=0.1",
         "--policy.branch_dropout=0.0",
     ]
-    print("[demo] $ " + " ".join(command), flush=True)
-    subprocess.run(command, check=True, env={**os.environ, "WANDB_MODE": "disabled"})
+    command = short_run_command(
+        policy,
+        REPO_ID,
+        dataset_root,
+        output / "train" / name,
+        args.steps,
+        args.batch_size,
+        args.num_workers,
+        log_points=10,
+    )
+    run_lerobot_train(command, "demo")
     return checkpoint
 
 

@@ -56,6 +56,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from lerobot_cil.lerobot_train import lerobot_train_script
 from lerobot_cil.recipes import RECIPES, dataset_of
 from lerobot_cil.train_log import parse_loss_line
 
@@ -233,11 +234,6 @@ def collect_stage(spec: dict, profile: Profile, root: Path) -> dict:
 
 
 # --- stage 2: training ----------------------------------------------------------------------------
-
-
-def lerobot_train_script() -> str:
-    beside = Path(sys.executable).with_name("lerobot-train")
-    return str(beside) if beside.exists() else (shutil.which("lerobot-train") or "lerobot-train")
 
 
 def checkpoint_of(run: Path) -> Path:
