@@ -74,7 +74,7 @@ def evaluate(args: argparse.Namespace, agent: list[str], town: str, path: Path) 
         *agent,
         f"--episodes_per_task={args.episodes_per_task}",
         f"--tasks={args.tasks}",
-        "--weathers=train,test",
+        f"--weathers={args.weathers}",
         f"--seed={args.seed}",
         f"--output={path}",
     ]
@@ -100,6 +100,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num_workers", type=int, default=1)
     parser.add_argument("--episodes_per_task", type=int, default=1, help="per task and weather split")
     parser.add_argument("--tasks", default="straight,one_turn,navigation")
+    parser.add_argument(
+        "--weathers",
+        default="train,test",
+        help="benchmark weathers: splits (train, test) or weathers by name, e.g. clear_noon,wet_sunset",
+    )
     parser.add_argument("--seed", type=int, default=0)
     add_bool_flag(parser, "--retrain", "train and evaluate again even if outputs exist")
     add_bool_flag(

@@ -1,6 +1,7 @@
 """`lerobot-cil reproduce`: the paper's Table 1 in `cil_town`, from data collection to the table.
 
     lerobot-cil reproduce --profile=quick --output=outputs/reproduce_quick
+    lerobot-cil reproduce --profile=standard --output=outputs/reproduce_standard
     lerobot-cil reproduce --profile=full --output=outputs/reproduce [--rows=branched,no_noise]
 
 Stages, each skipped when its output is already there and was made with the same settings (so a
@@ -15,9 +16,10 @@ under "settings" in the JSON):
    (`DIR/train/<row>`, log in `DIR/train/<row>.log`; a stopped row resumes from its last
    checkpoint with the stock `lerobot-train --resume=true`, or starts again if it has none);
 3. benchmark every row, and the scripted expert as the ceiling, in town1 and town2 on the same
-   start-goal poses, each under every weather of the split, through the same function as
-   `lerobot-cil benchmark` (`DIR/bench/<row>/<town>.json` in its layout, with a map of the routes
-   driven next to it);
+   start-goal poses, each under every weather of the profile's splits, through the same function
+   as `lerobot-cil benchmark` (`DIR/bench/<row>/<town>.json` in its layout, with a map of the
+   routes driven next to it), `--workers` (town, agent) benchmarks at a time in processes of
+   their own;
 4. write `DIR/table.md` (Table-1-style, next to the paper's numbers), `DIR/results.json`,
    `DIR/success.png`, `DIR/training.png` and `DIR/map.png` (routes driven by the branched model).
 
@@ -28,6 +30,10 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
 - `quick`: a 2-core CPU in about an hour; far below the paper's scale (5 k frames, 900 steps of
   batch 32 with lighter dropout, 4 straight and 4 one-turn poses per town, each under the 4
   training weathers), so expect the ordering of the rows to be noisy.
+- `standard`: the experiment for a 2-core CPU, about 95 minutes quiet (arithmetic above it):
+  3 x 14 k frames, 1,500 steps of batch 32 per row, 6 poses per task (straight, one_turn,
+  navigation) and town, each under all 6 weathers: 108 episodes per row and town, enough for
+  95 % intervals of at most +-10 points and paired tests of the paper's claims.
 - `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps),
   7 x 100 k steps of batch 120, 50 navigation poses with traffic per town and row under the 4
   training weathers. Duration,
@@ -95,11 +101,18 @@ class Profile:
     save_freq: int | None  # None: one checkpoint, at the end
     # benchmark
     tasks: tuple[str, ...]
-    weathers: tuple[str, ...]
+    weathers: tuple[str, ...]  # weather splits in town1, the training town
     episodes_per_task: int
     short_route_m: float | None = None  # cut every route to its first metres (tiny only)
     bench_fps: int = 10  # control rate of the benchmark (the datasets' 10 fps but in tiny)
+    bench_backend: str = "torch"  # what runs the network in the benchmark (float32 either way)
     train_args: tuple[str, ...] = field(default_factory=tuple)
+    town2_weathers: tuple[str, ...] | None = None  # weather splits in town2; None: as in town1
+    collect_workers: int = 1  # `lerobot-cil collect --workers` (the data do not depend on it)
+
+    def splits(self, town: str) -> tuple[str, ...]:
+        """The weather splits a town is benchmarked under."""
+        return self.town2_weathers if town == "town2" and self.town2_weathers else self.weathers
 
 
 # `quick` (2-core CPU, well under an hour), by arithmetic from figures measured on a quiet 2-core
@@ -119,6 +132,22 @@ class Profile:
 #   4 poses each per town under the 4 training weathers (CoRL2017's protocol: every pose under
 #   every weather), 32 episodes per town: ~3 s each, 7 rows x 2 towns x 32 x 3 s = 22 min at worst;
 # total about an hour.
+# `standard` (a quiet 2-core CPU, under the 150-minute cap with room for the 1.5-2x swings of a
+# shared machine), from rates measured on this project's 2-core Xeon (AMX-BF16):
+# - data: 3 datasets x 48 episodes x <= 300 frames (<= 14.4 k frames each, 3x quick's), written
+#   as PNG frames: lerobot-train at batch 32 read them at ~160 samples/s against ~60 from AV1
+#   video through PyAV (no system FFmpeg), side by side on the same 1,761 frames; collection
+#   ~75 frames/s per process, two processes: ~5 min;
+# - training: every row 1,500 steps of batch 32 (48 k samples, ~3 passes), the same dropout as
+#   quick (chosen on quick's runs, before any standard benchmark), bfloat16 compiled: ~0.2 s a
+#   step plus ~40 s of start-up and compile per row: 7 x 340 s = 40 min;
+# - benchmark: straight, one_turn and navigation, 6 poses each per town under all 6 weathers
+#   (CoRL2017's four conditions: training / new town x training / held-out weathers): 108 episodes
+#   per row and town, a 95 % Wilson interval of at most +-9.3 points. A learned row drives ~1,600
+#   steps per pose and weather (navigation ~1,100 of them, ~330 m routes); 2 processes running
+#   the float32 graph in onnxruntime on one thread each went at ~280 steps/s (torch on 2 threads
+#   in one process: ~140), so 7 rows x 72 x 1,600 steps + the expert ~ 0.86 M steps ~ 51 min;
+# total about 95 minutes.
 SHORT_RUN_DROPOUT = ("--policy.conv_dropout=0.0", "--policy.fc_dropout=0.3", "--policy.branch_dropout=0.3")
 PROFILES: dict[str, Profile] = {
     "tiny": Profile(
@@ -161,6 +190,27 @@ PROFILES: dict[str, Profile] = {
         weathers=("train",),
         episodes_per_task=4,
         train_args=SHORT_RUN_DROPOUT,
+    ),
+    "standard": Profile(
+        "standard",
+        rows=ROWS,
+        episodes=48,
+        max_steps=300,
+        cameras="center,left,right",
+        video=False,  # PNG frames: 2.7x the training samples/s of AV1 video through PyAV (below)
+        vehicles=None,
+        pedestrians=None,
+        steps=1500,
+        batch_size=32,
+        num_workers=2,
+        log_freq=25,
+        save_freq=500,  # a stopped row resumes from its last checkpoint
+        tasks=("straight", "one_turn", "navigation"),
+        weathers=("train", "test"),
+        episodes_per_task=6,
+        train_args=SHORT_RUN_DROPOUT,
+        bench_backend="onnxruntime",
+        collect_workers=2,
     ),
     "full": Profile(
         "full",
@@ -224,7 +274,8 @@ def collect_stage(spec: dict, profile: Profile, root: Path) -> dict:
     # only once the dataset is finalized.
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    argv = collect_argv(spec, profile, partial)
+    # Not part of the key: the data do not depend on how many processes collect them.
+    argv = [*collect_argv(spec, profile, partial), f"--workers={profile.collect_workers}"]
     log.info("data %s: lerobot-cil collect %s", spec["name"], " ".join(argv))
     if collect.main(argv) != 0:
         raise RuntimeError(f"collect failed for {spec['name']}")
@@ -333,7 +384,7 @@ def fingerprint(checkpoint: Path) -> str:
 
 
 def benchmark_settings(
-    town: str, checkpoint: Path | None, profile: Profile, seed: int, dtype: str | None
+    town: str, checkpoint: Path | None, profile: Profile, seed: int, dtype: str | None, backend: str = "torch"
 ) -> dict:
     """Everything that decides a benchmark's numbers: the key a finished benchmark is reused by."""
     from lerobot_cil.sim.world import SIMULATOR_VERSION
@@ -344,10 +395,11 @@ def benchmark_settings(
         "episodes_per_task": profile.episodes_per_task,
         "seed": seed,
         "tasks": list(profile.tasks),
-        "weathers": list(profile.weathers),
+        "weathers": list(profile.splits(town)),
         "fps": profile.bench_fps,
         "short_route_m": profile.short_route_m,
         "dtype": None if checkpoint is None else dtype,
+        "backend": None if checkpoint is None else backend,
         "model": None if checkpoint is None else fingerprint(checkpoint),
         "simulator_version": SIMULATOR_VERSION,
     }
@@ -359,7 +411,11 @@ def benchmark_agent(output: Path, settings: dict, checkpoint: Path | None, devic
     from lerobot_cil.sim import benchmark
     from lerobot_cil.sim.agents import ExpertAgent, PolicyAgent
 
-    agent = ExpertAgent() if checkpoint is None else PolicyAgent(str(checkpoint), device, settings["dtype"])
+    agent = (
+        ExpertAgent()
+        if checkpoint is None
+        else PolicyAgent(str(checkpoint), device, settings["dtype"], settings["backend"])
+    )
     metres = settings["short_route_m"]
     return benchmark.run(
         output,
@@ -371,7 +427,9 @@ def benchmark_agent(output: Path, settings: dict, checkpoint: Path | None, devic
         tuple(settings["tasks"]),
         settings["fps"],
         route_transform=None if metres is None else (lambda town, route: shorten(town, route, metres)),
-        extra_settings={k: settings[k] for k in ("short_route_m", "dtype", "model", "simulator_version")},
+        extra_settings={
+            k: settings[k] for k in ("short_route_m", "dtype", "backend", "model", "simulator_version")
+        },
         desc=f"Benchmark {output.parent.name} in {settings['town']}",
     )
 
@@ -393,7 +451,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--profile",
         default="quick",
         choices=list(PROFILES),
-        help="tiny: the test's seconds; quick: a 2-core CPU, about an hour; full: the paper's scale, a GPU",
+        help="tiny: the test's seconds; quick: a 2-core CPU, under an hour; standard: a 2-core CPU, "
+        "about 95 minutes, rows told apart; full: the paper's scale, a GPU",
     )
     parser.add_argument("--output", required=True, help="folder for data, runs, results (reused to resume)")
     parser.add_argument("--rows", default=None, help=f"comma-separated, from {','.join(ROWS)}")
@@ -405,6 +464,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         choices=["float32", "bfloat16", "checkpoint"],
         help="inference precision in the benchmark ('checkpoint': as trained)",
     )
+    parser.add_argument(
+        "--benchmark_backend",
+        default=None,
+        choices=["torch", "onnxruntime"],
+        help="what runs the network in the benchmark (default: the profile's)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="benchmark processes at a time (default: one per core, at most 8)",
+    )
     args = parser.parse_args(argv)
     profile = PROFILES[args.profile]
     rows = profile.rows if args.rows is None else tuple(r.strip() for r in args.rows.split(",") if r.strip())
@@ -412,6 +483,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if bad or not rows:
         parser.error(f"unknown --rows {bad}; choose from {', '.join(ROWS)}")
     args.row_list = tuple(r for r in ROWS if r in rows)  # the paper's order
+    args.benchmark_backend = args.benchmark_backend or profile.bench_backend
+    if args.workers is None:
+        args.workers = max(1, min(8, len(os.sched_getaffinity(0))))
+    elif args.workers < 1:
+        parser.error("--workers must be at least 1")
     return args
 
 
@@ -473,11 +549,12 @@ def run_stages(
         name = datasets[row]["name"]
         timed("train", train_stage, row, profile, out / "data" / name, out / "train" / row, data_keys[name])
     dtype = None if args.benchmark_dtype == "checkpoint" else args.benchmark_dtype
+    jobs = []
     for agent in (EXPERT, *args.row_list):
         for town in TOWNS:
             target = out / "bench" / agent / f"{town}.json"
             checkpoint = None if agent == EXPERT else checkpoint_of(out / "train" / agent)
-            settings = benchmark_settings(town, checkpoint, profile, args.seed, dtype)
+            settings = benchmark_settings(town, checkpoint, profile, args.seed, dtype, args.benchmark_backend)
             if finished_with(target, settings):
                 log.info("benchmark %s in %s: done (%s)", agent, town, target)
                 continue
@@ -485,7 +562,44 @@ def run_stages(
                 log.info(
                     "benchmark %s in %s: %s was made with other settings, running again", agent, town, target
                 )
-            timed("benchmark", benchmark_agent, target, settings, checkpoint, device)
+            jobs.append((target, settings, checkpoint, device))
+    timed("benchmark", run_benchmarks, jobs, args.workers)
+
+
+def _benchmark_process(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _benchmark_job(target: Path, settings: dict, checkpoint: Path | None, device: str) -> Path:
+    benchmark_agent(target, settings, checkpoint, device)
+    return target
+
+
+def run_benchmarks(jobs: list[tuple], workers: int) -> None:
+    """Runs the (agent, town) benchmarks, `workers` at a time in processes of their own, each with
+    its share of the cores (one core each on a 2-core CPU: batch-1 inference and the simulator
+    use one core far better than two). Each writes its JSON when done, so a stopped stage keeps
+    the finished ones."""
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            _benchmark_job(*job)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, len(os.sched_getaffinity(0)) // workers)
+    log.info("benchmark: %d jobs in %d processes of %d thread(s)", len(jobs), workers, threads)
+    with ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_benchmark_process,
+        initargs=(threads,),
+    ) as pool:
+        futures = [pool.submit(_benchmark_job, *job) for job in jobs]
+        for future in as_completed(futures):
+            log.info("benchmark: wrote %s", future.result())
 
 
 if __name__ == "__main__":

@@ -63,16 +63,24 @@ def aggregate(result: dict[str, Any]) -> dict[str, Any]:
     infractions = int(sum(sum(e["infractions"].values()) for e in episodes))
     successes = int(sum(bool(e["success"]) for e in episodes))
     tasks: dict[str, dict[str, int]] = {}
+    weathers: dict[str, dict[str, Any]] = {}
+    splits: dict[str, dict[str, int]] = {}
     for e in episodes:
-        cell = tasks.setdefault(e["task"], {"successes": 0, "episodes": 0})
-        cell["successes"] += bool(e["success"])
-        cell["episodes"] += 1
+        for cell in (
+            tasks.setdefault(e["task"], {"successes": 0, "episodes": 0}),
+            weathers.setdefault(e["weather"], {"split": e["split"], "successes": 0, "episodes": 0}),
+            splits.setdefault(e["split"], {"successes": 0, "episodes": 0}),
+        ):
+            cell["successes"] += bool(e["success"])
+            cell["episodes"] += 1
     return {
         "episodes": len(episodes),
         "successes": successes,
         "success_rate": 100.0 * successes / len(episodes) if episodes else math.nan,
         "success_wilson95": list(wilson_interval(successes, len(episodes))),
         "by_task": tasks,
+        "by_weather": weathers,
+        "by_split": splits,
         "never_moved": int(sum(e["distance_m"] < NEVER_MOVED_M for e in episodes)),
         "km_driven": km,
         "infractions": infractions,
@@ -91,49 +99,101 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
-# The paper's claims that Table 1 supports, each as (better row, worse row, towns, task or None):
-# the rows drive the same episodes, so each is tested paired, episode by episode.
-CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], str | None], ...] = (
-    ("branched > command input", "branched", "command_input", TOWNS, None),
-    ("branched > non-conditional on one-turn routes", "branched", "non_conditional", TOWNS, "one_turn"),
-    ("branched > goal-conditional on one-turn routes", "branched", "goal_conditional", TOWNS, "one_turn"),
-    ("no noise injection < branched, in town2", "branched", "no_noise", ("town2",), None),
-    ("no augmentation < branched, in town2", "branched", "no_augmentation", ("town2",), None),
-    ("shallow < branched, in town2", "branched", "shallow", ("town2",), None),
+# The paper's claims that Table 1 supports, each as (claim, better row, worse row, towns, tasks,
+# weather split): the rows drive the same episodes, so each is tested paired, episode by episode.
+# None: every task / split the profile has. "Routes with a turn": one_turn and navigation.
+TURN_TASKS = ("one_turn", "navigation", "navigation_dynamic")
+CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], tuple[str, ...] | None, str | None], ...] = (
+    ("branched > command input", "branched", "command_input", TOWNS, None, None),
+    (
+        "branched > non-conditional on routes with a turn",
+        "branched",
+        "non_conditional",
+        TOWNS,
+        TURN_TASKS,
+        None,
+    ),
+    (
+        "branched > goal-conditional on routes with a turn",
+        "branched",
+        "goal_conditional",
+        TOWNS,
+        TURN_TASKS,
+        None,
+    ),
+    ("no noise injection < branched", "branched", "no_noise", TOWNS, None, None),
+    ("no noise injection < branched, in town2", "branched", "no_noise", ("town2",), None, None),
+    ("no augmentation < branched, in town2", "branched", "no_augmentation", ("town2",), None, None),
+    (
+        "no augmentation < branched, town2 held-out weathers",
+        "branched",
+        "no_augmentation",
+        ("town2",),
+        None,
+        "test",
+    ),
+    ("shallow < branched, in town2", "branched", "shallow", ("town2",), None, None),
 )
 
+Outcomes = dict[tuple[str, str, str, str], bool]  # (town, task, route_id, weather) -> success
 
-def _outcomes(out: Path, agent: str, towns: tuple[str, ...], task: str | None) -> dict[tuple, bool] | None:
+
+def _outcomes(
+    out: Path, agent: str, towns: tuple[str, ...], tasks: tuple[str, ...] | None, split: str | None
+) -> Outcomes | None:
     outcomes = {}
     for town in towns:
         path = out / "bench" / agent / f"{town}.json"
         if not path.exists():
             return None
         for e in json.loads(path.read_text())["episodes"]:
-            if task is None or e["task"] == task:
+            if (tasks is None or e["task"] in tasks) and (split is None or e["split"] == split):
                 outcomes[town, e["task"], e["route_id"], e["weather"]] = bool(e["success"])
     return outcomes
 
 
+def sign_test_by_pose(a: Outcomes, b: Outcomes) -> tuple[int, int, float]:
+    """The paired test at the level of start-goal poses, for when the weathers of one pose are not
+    independent draws: per pose (town, task, route), which row completed it under more weathers;
+    an exact two-sided sign test over the poses where they differ (ties dropped). Returns (poses
+    where a did better, poses where b did better, p)."""
+    score: dict[tuple[str, str, str], int] = {}
+    for key, success in a.items():
+        pose = key[:3]
+        score[pose] = score.get(pose, 0) + int(success) - int(b[key])
+    better = sum(v > 0 for v in score.values())
+    worse = sum(v < 0 for v in score.values())
+    return better, worse, mcnemar_exact(better, worse)
+
+
 def paired_claims(out: Path) -> list[dict[str, Any]]:
-    """Each claim of `CLAIMS` whose two rows were benchmarked: the episodes only the better row
-    completes, only the worse one does, and the exact McNemar p-value."""
+    """Each claim of `CLAIMS` whose two rows were benchmarked on its episodes: the episodes only
+    the better row completes, only the worse one does, the exact McNemar p-value, and the same
+    question asked per start-goal pose (`sign_test_by_pose`)."""
     claims = []
-    for claim, better, worse, towns, task in CLAIMS:
-        a, b = _outcomes(out, better, towns, task), _outcomes(out, worse, towns, task)
-        if a is None or b is None or a.keys() != b.keys():
+    for claim, better, worse, towns, tasks, split in CLAIMS:
+        a, b = _outcomes(out, better, towns, tasks, split), _outcomes(out, worse, towns, tasks, split)
+        if not a or b is None or a.keys() != b.keys():
             continue
         only_a = sum(a[k] and not b[k] for k in a)
         only_b = sum(b[k] and not a[k] for k in a)
         p = mcnemar_exact(only_a, only_b)
+        poses_better, poses_worse, p_poses = sign_test_by_pose(a, b)
         claims.append(
             dict(
                 claim=claim,
                 episodes=len(a),
+                better_success=100.0 * sum(a.values()) / len(a),
+                worse_success=100.0 * sum(b.values()) / len(b),
                 only_better=only_a,
                 only_worse=only_b,
                 p=p,
                 supported=bool(p < 0.05 and only_a > only_b),
+                poses=len({k[:3] for k in a}),
+                poses_better=poses_better,
+                poses_worse=poses_worse,
+                p_poses=p_poses,
+                supported_by_poses=bool(p_poses < 0.05 and poses_better > poses_worse),
             )
         )
     return claims
@@ -197,8 +257,9 @@ def table_markdown(results: dict[str, Any]) -> str:
         "",
         f"Ours: data {data} (town1, training weathers, {p['cameras']}); training {p['steps']} steps of "
         f"batch {p['batch_size']}; benchmark {p['episodes_per_task']} start-goal pose(s) per task "
-        f"({', '.join(p['tasks'])}) and town, each under every weather of the "
-        f"{', '.join(p['weathers'])} split(s), the same episodes for every row.",
+        f"({', '.join(p['tasks'])}) and town, each under every weather of its split(s) (town1: "
+        f"{', '.join(p['weathers'])}; town2: {', '.join(p.get('town2_weathers') or p['weathers'])}), "
+        "the same episodes for every row.",
         "Paper: CARLA, 2 h of driving, 50 start-goal pairs at least 1 km apart per town.",
         "Success rate in %; km per infraction of any kind ('>x': none in x km).",
         "",
@@ -231,21 +292,26 @@ def table_markdown(results: dict[str, Any]) -> str:
     if results["timings_s"]:
         spent = ", ".join(f"{k} {v / 60:.1f} min" for k, v in results["timings_s"].items())
         lines.append(f"Wall time (all runs in this folder): {spent}.")
-    lines += ["", *_task_table(results, order)]
+    lines += ["", *_task_table(results, order), "", *_weather_table(results, order)]
     if results.get("claims"):
         lines += [
             "",
-            "The paper's claims, tested paired (the same episodes for both rows; exact McNemar test on "
-            "the episodes one row completes and the other does not). A start-goal pose is driven under "
-            "several weathers, and those episodes are not independent, so p is optimistic:",
+            "The paper's claims, tested paired (the same episodes for both rows). By episode: an exact "
+            "McNemar test on the episodes one row completes and the other does not; a start-goal pose "
+            "driven under several weathers gives episodes that are not independent, so this p is "
+            "optimistic. By pose: an exact sign test on the poses one row completes under more "
+            "weathers than the other (ties dropped), the conservative reading:",
             "",
-            "| Claim | episodes | only the first row | only the second | p | supported at p < 0.05 |",
-            "|---|---:|---:|---:|---:|---|",
+            "| Claim | episodes | success first / second | only the first | only the second | p "
+            "| poses: first / second better of | p (poses) | supported at p < 0.05 (episodes / poses) |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---|",
         ]
         for c in results["claims"]:
             lines.append(
-                f"| {c['claim']} | {c['episodes']} | {c['only_better']} | {c['only_worse']} | {c['p']:.2g} "
-                f"| {'yes' if c['supported'] else 'no'} |"
+                f"| {c['claim']} | {c['episodes']} | {c['better_success']:.0f}% / {c['worse_success']:.0f}% "
+                f"| {c['only_better']} | {c['only_worse']} | {c['p']:.2g} "
+                f"| {c['poses_better']} / {c['poses_worse']} of {c['poses']} | {c['p_poses']:.2g} "
+                f"| {'yes' if c['supported'] else 'no'} / {'yes' if c['supported_by_poses'] else 'no'} |"
             )
     return "\n".join(lines) + "\n"
 
@@ -283,6 +349,41 @@ def _task_table(results: dict[str, Any], order: list[str]) -> list[str]:
             )
         moved = [str(entry[t]["never_moved"]) if entry[t] else "—" for t in TOWNS]
         lines.append(f"| {entry['label']} | " + " | ".join(cells) + f" | {' / '.join(moved)} |")
+    return lines
+
+
+def _weather_table(results: dict[str, Any], order: list[str]) -> list[str]:
+    """Success per weather in each town (training weathers first, then held-out ones), and per
+    split where a town has both."""
+    expert = results["agents"]["expert"]
+    columns = []
+    for town in TOWNS:
+        by_weather = (expert[town] or {}).get("by_weather", {})
+        ordered = sorted(by_weather, key=lambda w: (by_weather[w]["split"] != "train", w))
+        columns += [(town, "weather", w, by_weather[w]["split"]) for w in ordered]
+        splits = (expert[town] or {}).get("by_split", {})
+        if len(splits) > 1:
+            columns += [(town, "split", s, s) for s in splits]
+    if not columns:
+        return []
+    head = [
+        f"{town} {name}{' (held out)' if split == 'test' and kind == 'weather' else ''}"
+        + (" weathers, all" if kind == "split" else "")
+        for town, kind, name, split in columns
+    ]
+    lines = [
+        "Per weather (episodes completed / driven; every pose of the town under each weather):",
+        "",
+        "| Model | " + " | ".join(head) + " |",
+        "|---|" + "---:|" * len(columns),
+    ]
+    for agent in order:
+        entry = results["agents"][agent]
+        cells = []
+        for town, kind, name, _ in columns:
+            cell = (entry[town] or {}).get("by_weather" if kind == "weather" else "by_split", {}).get(name)
+            cells.append(f"{cell['successes']}/{cell['episodes']}" if cell else "—")
+        lines.append(f"| {entry['label']} | " + " | ".join(cells) + " |")
     return lines
 
 

@@ -6,9 +6,10 @@ from lerobot_cil.cli import main
 
 
 def test_main_job_collects_trains_and_benchmarks(tmp_path, capsys):
+    # One training and one held-out weather, not all six: the benchmark is most of the test's time.
     args = [
         f"--output={tmp_path}", "--episodes=1", "--max_steps=40", "--steps=2", "--batch_size=4",
-        "--num_workers=0", "--tasks=straight",
+        "--num_workers=0", "--tasks=straight", "--weathers=clear_noon,wet_sunset",
     ]  # fmt: skip
     assert main(["demo", *args]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())

@@ -127,9 +127,11 @@ def test_wilson_interval_on_known_values():
 
 
 def test_aggregate_counts_per_task_and_cars_that_never_started():
-    def episode(task, success, distance, infractions=0):
+    def episode(task, success, distance, infractions=0, weather="clear_noon", split="train"):
         return {
             "task": task,
+            "weather": weather,
+            "split": split,
             "success": success,
             "distance_m": distance,
             "infractions": {"sidewalk": infractions},
@@ -140,8 +142,8 @@ def test_aggregate_counts_per_task_and_cars_that_never_started():
             "episodes": [
                 episode("straight", True, 80.0),
                 episode("straight", False, 0.2),  # stood still until the timeout
-                episode("one_turn", False, 40.0, infractions=2),
-                episode("one_turn", True, 90.0),
+                episode("one_turn", False, 40.0, infractions=2, weather="wet_sunset", split="test"),
+                episode("one_turn", True, 90.0, weather="wet_sunset", split="test"),
             ]
         }
     )
@@ -149,6 +151,14 @@ def test_aggregate_counts_per_task_and_cars_that_never_started():
     assert cell["by_task"] == {
         "straight": {"successes": 1, "episodes": 2},
         "one_turn": {"successes": 1, "episodes": 2},
+    }
+    assert cell["by_weather"] == {
+        "clear_noon": {"split": "train", "successes": 1, "episodes": 2},
+        "wet_sunset": {"split": "test", "successes": 1, "episodes": 2},
+    }
+    assert cell["by_split"] == {
+        "train": {"successes": 1, "episodes": 2},
+        "test": {"successes": 1, "episodes": 2},
     }
     assert cell["never_moved"] == 1
     assert cell["infractions"] == 2 and math.isclose(cell["km_driven"], 0.2102)
@@ -163,7 +173,13 @@ def test_exact_mcnemar_on_known_values():
 def test_paired_claims_compare_the_same_episodes(tmp_path):
     def write(agent, town, successes):
         episodes = [
-            {"task": "one_turn", "route_id": f"one_turn-{k:03d}", "weather": "clear_noon", "success": ok}
+            {
+                "task": "one_turn",
+                "route_id": f"one_turn-{k:03d}",
+                "weather": "clear_noon",
+                "split": "train",
+                "success": ok,
+            }
             for k, ok in enumerate(successes)
         ]
         path = tmp_path / "bench" / agent / f"{town}.json"
@@ -176,7 +192,29 @@ def test_paired_claims_compare_the_same_episodes(tmp_path):
     (claim,) = [c for c in paired_claims(tmp_path) if "non-conditional" in c["claim"]]
     assert (claim["episodes"], claim["only_better"], claim["only_worse"]) == (16, 12, 2)
     assert math.isclose(claim["p"], mcnemar_exact(12, 2)) and claim["supported"]
+    # One weather per pose here, so the pose-level test sees the same split.
+    assert (claim["poses"], claim["poses_better"], claim["poses_worse"]) == (16, 12, 2)
+    assert claim["supported_by_poses"]
     assert not [c for c in paired_claims(tmp_path) if "command input" in c["claim"]]  # not benchmarked
+
+
+def test_the_pose_level_test_counts_a_pose_once_whatever_its_weathers():
+    from lerobot_cil.reproduce_report import sign_test_by_pose
+
+    weathers = ("clear_noon", "overcast", "wet_dark", "sunset")
+    # Pose 0: a completes it under 4 weathers, b under 1; pose 1: both under 2 (a tie, dropped);
+    # pose 2: b under 3, a under 2.
+    counts = {0: (4, 1), 1: (2, 2), 2: (2, 3)}
+    a, b = {}, {}
+    for pose, (na, nb) in counts.items():
+        for k, w in enumerate(weathers):
+            key = ("town1", "one_turn", f"one_turn-{pose:03d}", w)
+            a[key], b[key] = k < na, k < nb
+    assert sign_test_by_pose(a, b) == (1, 1, 1.0)
+    # Ten poses that a completes under every weather and b under none: p = 2 / 2**10.
+    a = {("town2", "straight", f"straight-{p:03d}", w): True for p in range(10) for w in weathers}
+    b = dict.fromkeys(a, False)
+    assert sign_test_by_pose(a, b) == (10, 0, 2 / 2**10)
 
 
 @pytest.fixture(scope="module")
@@ -272,7 +310,9 @@ def test_a_changed_setting_reruns_only_what_it_changes(tiny_run, monkeypatch):
     real = reproduce.benchmark_agent
     monkeypatch.setattr(reproduce, "benchmark_agent", lambda *a: ran.append(a[0]) or real(*a))
     out = tiny_run
-    assert reproduce.main(["--profile=tiny", f"--output={out}", "--seed=1", "--rows=branched"]) == 0
+    # One process, so that the patched benchmark_agent is the one that runs.
+    argv = ["--profile=tiny", f"--output={out}", "--seed=1", "--rows=branched", "--workers=1"]
+    assert reproduce.main(argv) == 0
     assert sorted(p.parent.name + "/" + p.name for p in ran) == [
         "branched/town1.json",
         "branched/town2.json",
@@ -333,3 +373,58 @@ def test_profile_policy_overrides_name_fields_of_every_rows_policy(profile, tmp_
             key, _, value = flag.removeprefix("--").partition("=")
             assert key.startswith("policy.") and key.removeprefix("policy.") in names, flag
             assert value, flag
+
+
+@pytest.mark.parametrize("profile", sorted(reproduce.PROFILES))
+def test_every_row_of_a_profile_shares_data_steps_and_routes(profile, tmp_path):
+    from lerobot_cil.reproduce import TOWNS, benchmark_settings, collect_argv, fresh_train_command
+
+    p = reproduce.PROFILES[profile]
+    # Data: every row's dataset is collected with the same flags, but for the row's own change
+    # (the goal columns of goal_conditional, no noise for no_noise): the same seed, so the same
+    # routes, traffic and weathers.
+    own = ("--repo_id", "--root", "--goal_columns", "--noise_fraction")
+    flags = {
+        row: [a for a in collect_argv(dataset_of(row), p, tmp_path) if not a.startswith(own)]
+        for row in p.rows
+    }
+    assert all(f == flags[p.rows[0]] for f in flags.values()), flags
+    assert any(f.startswith("--seed=") for f in flags[p.rows[0]])
+    # Training: the same steps, batch, workers and regularization flags after each row's recipe,
+    # and recipes that agree on everything but the row's own policy change.
+    commands = {row: fresh_train_command(row, p, tmp_path / "data", tmp_path / "run")[2:] for row in p.rows}
+    assert all(c == commands[p.rows[0]] for c in commands.values())
+    shared = ("batch_size", "steps", "seed", "num_workers", "save_freq", "log_freq")
+    for row in p.rows:
+        r = recipe(row)
+        assert {k: r[k] for k in shared} == {k: recipe("branched")[k] for k in shared}, row
+        assert (r["policy"]["optimizer_lr"], r["policy"]["dtype"]) == (2e-4, "auto"), row
+    # Routes: a row's benchmark key differs from another's only by which model drives.
+    checkpoints = []
+    for row in p.rows[:2]:
+        (tmp_path / row).mkdir()
+        (tmp_path / row / "model.safetensors").write_bytes(row.encode())
+        checkpoints.append(tmp_path / row)
+    for town in TOWNS:
+        a, b = (benchmark_settings(town, c, p, 0, "float32", p.bench_backend) for c in checkpoints)
+        assert {k for k in a if a[k] != b[k]} == {"agent", "model"}
+        expert = benchmark_settings(town, None, p, 0, "float32")
+        assert {k for k in a if a[k] != expert[k]} == {"agent", "model", "dtype", "backend"}
+
+
+def test_the_standard_profile_has_the_episodes_for_a_10_point_interval():
+    # A 95 % Wilson interval no wider than +-10 points at any success rate (widest at 50 %) needs
+    # about 96 episodes per row and town; the standard profile drives at least that many, with
+    # straight, one-turn and navigation routes, under training and held-out weathers.
+    from lerobot_cil.reproduce import TOWNS
+    from lerobot_cil.sim.weather import weather_names
+
+    p = reproduce.PROFILES["standard"]
+    assert {"straight", "one_turn", "navigation"} <= set(p.tasks)
+    # CoRL2017's four conditions: training town / new town, training / held-out weathers.
+    assert p.splits("town1") == p.splits("town2") == ("train", "test")
+    for town in TOWNS:
+        n = len(p.tasks) * p.episodes_per_task * sum(len(weather_names(s)) for s in p.splits(town))
+        low, high = wilson_interval(n // 2, n)
+        assert (high - low) / 2 <= 10.0, (town, n)
+    assert set(p.rows) == set(reproduce.ROWS)

@@ -171,6 +171,25 @@ def test_benchmark_with_a_policy_checkpoint(checkpoint, tmp_path):
         "sidewalk",
     }
     assert result["settings"]["agent"] == str(checkpoint)
+    assert (result["settings"]["backend"], result["settings"]["dtype"]) == ("torch", "float32")
+
+
+def test_benchmark_on_onnxruntime_drives_as_torch_does_under_a_named_weather(checkpoint, tmp_path):
+    # The same episode with the network in onnxruntime (float32 graph, parity 1e-4): the same
+    # drive to within float noise; a weather given by name keeps its own split.
+    results = {}
+    for backend in ("torch", "onnxruntime"):
+        output = tmp_path / f"{backend}.json"
+        argv = [f"--policy.path={checkpoint}", "--town=town1", "--episodes_per_task=1", "--tasks=straight"]
+        rc = benchmark.main(
+            [*argv, "--weathers=wet_sunset", f"--policy.inference_backend={backend}", f"--output={output}"]
+        )
+        assert rc == 0
+        results[backend] = json.loads(output.read_text())
+    assert results["onnxruntime"]["settings"]["backend"] == "onnxruntime"
+    (a,), (b,) = results["torch"]["episodes"], results["onnxruntime"]["episodes"]
+    assert (a["weather"], a["split"]) == (b["weather"], b["split"]) == ("wet_sunset", "test")
+    assert abs(a["distance_m"] - b["distance_m"]) < 0.05 * max(1.0, a["distance_m"])
 
 
 def test_benchmark_with_the_expert(tmp_path):

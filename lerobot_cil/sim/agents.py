@@ -18,6 +18,7 @@ class ExpertAgent:
 
     def __init__(self, params: ExpertParams | None = None):
         self.params = params
+        self.settings: dict = {}  # what of the agent decides the numbers, for the benchmark's JSON
         self._expert: Expert | None = None
 
     def reset(self, sim: Simulation) -> None:
@@ -34,9 +35,11 @@ class PolicyAgent:
 
     `dtype`: inference precision (the policy's `inference_dtype`); float32 by default, because at
     batch 1 on a CPU bfloat16 autocast measured slower here, and the weights are float32 either
-    way. None keeps the checkpoint's own setting."""
+    way. None keeps the checkpoint's own setting. `backend`: "torch", or "onnxruntime" (the same
+    float32 graph, exported at load, parity within 1e-4; on one thread it is about 2.5x faster than
+    torch, the setting of parallel benchmark processes)."""
 
-    def __init__(self, path: str, device: str = "cpu", dtype: str | None = "float32"):
+    def __init__(self, path: str, device: str = "cpu", dtype: str | None = "float32", backend: str = "torch"):
         import torch
         from lerobot.configs import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -45,7 +48,13 @@ class PolicyAgent:
         config.device = device
         if dtype is not None:
             config.inference_dtype = dtype
+        config.inference_backend = backend
+        if backend == "onnxruntime":
+            config.onnx_threads = torch.get_num_threads()
         self.name = str(path)
+        # onnxruntime always runs the float32 graph.
+        dtype_used = "float32" if backend == "onnxruntime" else config.resolved_inference_dtype()
+        self.settings = {"dtype": dtype_used, "backend": backend}
         self.policy = get_policy_class(config.type).from_pretrained(path, config=config)
         self.policy.eval()
         self.pre, self.post = make_pre_post_processors(

@@ -30,7 +30,7 @@ from lerobot_cil.sim.planner import Route
 from lerobot_cil.sim.tasks import TASKS, pose_set, task_poses, task_traffic
 from lerobot_cil.sim.topdown import draw_disc, draw_polyline, map_image, save_png, to_pixels
 from lerobot_cil.sim.town import TOWNS, Town, make_town
-from lerobot_cil.sim.weather import weather, weather_names
+from lerobot_cil.sim.weather import TEST_WEATHERS, TRAIN_WEATHERS, split_of, weather, weather_names
 from lerobot_cil.sim.world import SIMULATOR_VERSION, Simulation
 
 TASK_COLORS = {
@@ -106,7 +106,10 @@ def benchmark_plan(
             for task in tasks:
                 for k, route in enumerate(poses[pose_set(task)]):
                     route_id = f"{pose_set(task)}-{k:03d}"
-                    plan.append(EpisodeSpec(task, route, route_id, weather_name, split, seed * 100_003 + k))
+                    spec = EpisodeSpec(
+                        task, route, route_id, weather_name, split_of(weather_name), seed * 100_003 + k
+                    )
+                    plan.append(spec)
     return plan
 
 
@@ -319,6 +322,7 @@ def run(
         "weathers": list(splits),
         "fps": fps,
         "simulator_version": SIMULATOR_VERSION,
+        **agent.settings,
         **(extra_settings or {}),
     }
     episodes = benchmark(
@@ -341,8 +345,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         choices=["float32", "bfloat16", "checkpoint"],
         help="inference precision ('checkpoint': as trained)",
     )
+    parser.add_argument(
+        "--policy.inference_backend",
+        dest="backend",
+        default="torch",
+        choices=["torch", "onnxruntime"],
+        help="what runs the network: torch, or onnxruntime (float32 ONNX graph exported at load)",
+    )
     parser.add_argument("--episodes_per_task", type=int, default=25, help="start-goal poses per task")
-    parser.add_argument("--weathers", default="train,test", help="weather splits: train, test or both")
+    parser.add_argument(
+        "--weathers",
+        default="train,test",
+        help="comma list of weather splits (train: the 4 training weathers, test: the 2 held out) "
+        "or single weathers by name",
+    )
     parser.add_argument("--tasks", default=",".join(TASKS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -354,8 +370,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.episodes_per_task < 1:
         parser.error("--episodes_per_task must be >= 1")
     args.split_list = tuple(s.strip() for s in args.weathers.split(",") if s.strip())
-    if not args.split_list or any(s not in ("train", "test") for s in args.split_list):
-        parser.error("--weathers must list train and/or test")
+    known = ("train", "test", *TRAIN_WEATHERS, *TEST_WEATHERS)
+    if not args.split_list or any(s not in known for s in args.split_list):
+        parser.error(f"--weathers must list train, test or weathers by name ({', '.join(known[2:])})")
     args.task_list = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
     bad = [t for t in args.task_list if t not in TASKS]
     if bad or not args.task_list:
@@ -375,7 +392,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.expert:
         agent = ExpertAgent()
     else:
-        agent = PolicyAgent(args.policy_path, args.device, None if args.dtype == "checkpoint" else args.dtype)
+        dtype = None if args.dtype == "checkpoint" else args.dtype
+        agent = PolicyAgent(args.policy_path, args.device, dtype, args.backend)
     output = Path(args.output)
     result = run(output, args.town, agent, args.episodes_per_task, args.seed, args.split_list, args.task_list)
     print(table(result["results"]))

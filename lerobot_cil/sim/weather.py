@@ -100,3 +100,8 @@ def weather_names(split: str) -> tuple[str, ...]:
     if split == "all":
         return TRAIN_WEATHERS + TEST_WEATHERS
     return (weather(split).name,)
+
+
+def split_of(name: str) -> str:
+    """The split a weather belongs to: `train` or `test` (held out)."""
+    return "train" if weather(name).name in TRAIN_WEATHERS else "test"
