@@ -21,6 +21,7 @@ from pathlib import Path
 from lerobot_cil.cli import add_bool_flag
 from lerobot_cil.lerobot_train import run_lerobot_train, short_run_command
 from lerobot_cil.reproduce import SHORT_RUN_DROPOUT
+from lerobot_cil.sim.weather import TEST_WEATHERS, TRAIN_WEATHERS
 
 REPO_ID = "local/cil_demo_town1"
 
@@ -64,9 +65,18 @@ def train(args: argparse.Namespace, root: Path, output: Path) -> Path:
 
 
 def evaluate(args: argparse.Namespace, agent: list[str], town: str, path: Path) -> dict:
+    wanted = {
+        "episodes_per_task": args.episodes_per_task,
+        "tasks": args.tasks.split(","),
+        "weathers": args.weathers.split(","),
+        "seed": args.seed,
+    }
     if path.exists() and not args.retrain:
-        print(f"[demo] reusing {path}")
-        return json.loads(path.read_text())
+        done = json.loads(path.read_text())
+        if all(done["settings"].get(k) == v for k, v in wanted.items()):
+            print(f"[demo] reusing {path}")
+            return done
+        print(f"[demo] {path} was benchmarked with other settings; running it again")
     from lerobot_cil.sim import benchmark
 
     argv = [
@@ -113,6 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         "train with the paper's dropout (20 %% conv, 50 %% FC), not the lighter one",
     )
     args = parser.parse_args(argv)
+    # Checked before the minutes of collection and training, not when the benchmark starts.
+    known = ("train", "test", *TRAIN_WEATHERS, *TEST_WEATHERS)
+    if not args.weathers or any(w not in known for w in args.weathers.split(",")):
+        parser.error(f"--weathers must list train, test or weathers by name ({', '.join(known[2:])})")
 
     out: Path = args.output
     dataset = out / "dataset"

@@ -63,7 +63,8 @@ from typing import Any
 from tqdm import tqdm
 
 from lerobot_cil.lerobot_train import lerobot_train_script
-from lerobot_cil.recipes import RECIPES, dataset_of
+from lerobot_cil.machine import available_cores
+from lerobot_cil.recipes import RECIPES, dataset_of, recipe
 from lerobot_cil.train_log import parse_loss_line
 
 log = logging.getLogger("lerobot_cil.reproduce")
@@ -117,7 +118,8 @@ class Profile:
 
 # `quick` (2-core CPU, well under an hour), by arithmetic from figures measured on a quiet 2-core
 # machine: collection runs at ~70 frames/s with 3 cameras, training at ~0.3 s per step of batch 32
-# (bfloat16) plus ~20 s of start-up per run, the policy benchmark at ~150 steps/s.
+# (bfloat16) plus ~20 s of start-up per run, the policy benchmark at ~150 steps/s in one process
+# (measured before benchmarks ran 2 at a time: torch on one thread each, ~1.5x that).
 # - data: 3 datasets (town1, the same plus goal columns, no noise) x 16 episodes x <= 300 frames
 #   (random routes average ~450 frames, so most are cut at 300) = <= 4 800 frames each, ~3.5 min;
 # - training: 7 rows x 900 steps x 0.3 s = 32 min, plus 2.3 min of start-up; 900 x 32 = 29 k
@@ -316,10 +318,17 @@ def fresh_train_command(row: str, profile: Profile, data_root: Path, run: Path) 
     ]
 
 
+def train_key(row: str, profile: Profile, data_key: dict) -> dict:
+    """What decides a row's model: its recipe's content, the profile's flags and the data. No
+    absolute path: a moved checkout or output folder is not a reason to train again."""
+    flags = fresh_train_command(row, profile, Path("DATA"), Path("RUN"))[2:]  # after --config_path
+    return {"recipe": recipe(row), "flags": flags, "data": data_key}
+
+
 def train_stage(row: str, profile: Profile, data_root: Path, run: Path, data_key: dict) -> None:
     """Trains a row unless it is trained with the same command on the same data; a stopped run
     with the same settings resumes from its last checkpoint."""
-    key = {"command": fresh_train_command(row, profile, data_root, run)[1:], "data": data_key}
+    key = train_key(row, profile, data_key)
     if run.exists() and not finished_with(key_path(run), key, "key"):
         log.info("train %s: %s was trained with other settings or data; training again", row, run)
         shutil.rmtree(run)
@@ -384,7 +393,12 @@ def fingerprint(checkpoint: Path) -> str:
 
 
 def benchmark_settings(
-    town: str, checkpoint: Path | None, profile: Profile, seed: int, dtype: str | None, backend: str = "torch"
+    town: str,
+    checkpoint: Path | None,
+    profile: Profile,
+    seed: int,
+    dtype: str | None,
+    backend: str = "torch",
 ) -> dict:
     """Everything that decides a benchmark's numbers: the key a finished benchmark is reused by."""
     from lerobot_cil.sim.world import SIMULATOR_VERSION
@@ -484,8 +498,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"unknown --rows {bad}; choose from {', '.join(ROWS)}")
     args.row_list = tuple(r for r in ROWS if r in rows)  # the paper's order
     args.benchmark_backend = args.benchmark_backend or profile.bench_backend
+    if args.benchmark_backend == "onnxruntime" and args.benchmark_dtype != "float32":
+        parser.error("--benchmark_backend=onnxruntime runs the float32 graph: use --benchmark_dtype=float32")
     if args.workers is None:
-        args.workers = max(1, min(8, len(os.sched_getaffinity(0))))
+        args.workers = max(1, min(8, available_cores()))
     elif args.workers < 1:
         parser.error("--workers must be at least 1")
     return args
@@ -495,7 +511,7 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_cil.reproduce_report import write_report
 
     args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    show_progress_log()
     profile = PROFILES[args.profile]
     out = Path(args.output).resolve()  # absolute: checkpoints' train_config.json must resume from anywhere
     out.mkdir(parents=True, exist_ok=True)
@@ -530,8 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:  # a failed collect or lerobot-train: say which, keep what is done
         print(f"lerobot-cil reproduce: {e}", file=sys.stderr)
         return 1
-    # Every row benchmarked in this folder, also by earlier runs with other --rows.
-    rows = tuple(r for r in ROWS if r in args.row_list or (out / "bench" / r / f"{TOWNS[0]}.json").exists())
+    # Every row benchmarked in this folder with these settings, also by earlier runs with other --rows.
+    rows = current_rows(out, profile, args)
     table = write_report(out, profile, rows, timings)
     print(table)
     print(f"\nwrote {out / 'table.md'}, results.json, success.png, training.png, map.png")
@@ -548,27 +564,57 @@ def run_stages(
     for row in args.row_list:
         name = datasets[row]["name"]
         timed("train", train_stage, row, profile, out / "data" / name, out / "train" / row, data_keys[name])
-    dtype = None if args.benchmark_dtype == "checkpoint" else args.benchmark_dtype
     jobs = []
-    for agent in (EXPERT, *args.row_list):
-        for town in TOWNS:
-            target = out / "bench" / agent / f"{town}.json"
-            checkpoint = None if agent == EXPERT else checkpoint_of(out / "train" / agent)
-            settings = benchmark_settings(town, checkpoint, profile, args.seed, dtype, args.benchmark_backend)
-            if finished_with(target, settings):
-                log.info("benchmark %s in %s: done (%s)", agent, town, target)
-                continue
-            if target.exists():
-                log.info(
-                    "benchmark %s in %s: %s was made with other settings, running again", agent, town, target
-                )
-            jobs.append((target, settings, checkpoint, device))
+    for agent, town, target, settings, checkpoint in benchmark_targets(out, profile, args, args.row_list):
+        if finished_with(target, settings):
+            log.info("benchmark %s in %s: done (%s)", agent, town, target)
+            continue
+        if target.exists():
+            log.info(
+                "benchmark %s in %s: %s was made with other settings, running again", agent, town, target
+            )
+        jobs.append((target, settings, checkpoint, device))
     timed("benchmark", run_benchmarks, jobs, args.workers)
+
+
+def benchmark_targets(
+    out: Path, profile: Profile, args: argparse.Namespace, rows: tuple[str, ...]
+) -> list[tuple[str, str, Path, dict, Path | None]]:
+    """(agent, town, JSON, settings it must have been made with, checkpoint) of the expert and
+    each row in `rows` that has a trained model."""
+    dtype = None if args.benchmark_dtype == "checkpoint" else args.benchmark_dtype
+    targets = []
+    for agent in (EXPERT, *rows):
+        checkpoint = None if agent == EXPERT else checkpoint_of(out / "train" / agent)
+        if checkpoint is not None and not (checkpoint / "model.safetensors").exists():
+            continue
+        for town in TOWNS:
+            settings = benchmark_settings(town, checkpoint, profile, args.seed, dtype, args.benchmark_backend)
+            targets.append((agent, town, out / "bench" / agent / f"{town}.json", settings, checkpoint))
+    return targets
+
+
+def current_rows(out: Path, profile: Profile, args: argparse.Namespace) -> tuple[str, ...]:
+    """The rows whose benchmarks in this folder, in both towns, were made with this run's settings
+    (the same routes, weathers and inference as the expert's): the only ones the report compares.
+    A row benchmarked with another --seed, say, is left out, never paired with the others."""
+    finished: dict[str, int] = {}
+    for agent, _, target, settings, _ in benchmark_targets(out, profile, args, ROWS):
+        finished[agent] = finished.get(agent, 0) + finished_with(target, settings)
+    return tuple(r for r in ROWS if finished.get(r) == len(TOWNS))
+
+
+def show_progress_log() -> None:
+    """Stage messages at INFO. A LeRobot import may already have configured the root logger (a
+    module-level warning does that, at WARNING), and then basicConfig alone would show nothing."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    log.setLevel(logging.INFO)
 
 
 def _benchmark_process(threads: int) -> None:
     import torch
 
+    show_progress_log()
     torch.set_num_threads(threads)
 
 
@@ -581,7 +627,8 @@ def run_benchmarks(jobs: list[tuple], workers: int) -> None:
     """Runs the (agent, town) benchmarks, `workers` at a time in processes of their own, each with
     its share of the cores (one core each on a 2-core CPU: batch-1 inference and the simulator
     use one core far better than two). Each writes its JSON when done, so a stopped stage keeps
-    the finished ones."""
+    the finished ones. A failed benchmark does not stop the others; the stage then raises one
+    RuntimeError naming every failed one."""
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
             _benchmark_job(*job)
@@ -589,17 +636,34 @@ def run_benchmarks(jobs: list[tuple], workers: int) -> None:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    threads = max(1, len(os.sched_getaffinity(0)) // workers)
+    workers = min(workers, len(jobs))
+    threads = max(1, available_cores() // workers)
     log.info("benchmark: %d jobs in %d processes of %d thread(s)", len(jobs), workers, threads)
-    with ProcessPoolExecutor(
+    failed = []
+    pool = ProcessPoolExecutor(
         workers,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_benchmark_process,
         initargs=(threads,),
-    ) as pool:
-        futures = [pool.submit(_benchmark_job, *job) for job in jobs]
+    )
+    try:
+        futures = {pool.submit(_benchmark_job, *job): job[0] for job in jobs}
         for future in as_completed(futures):
-            log.info("benchmark: wrote %s", future.result())
+            try:
+                log.info("benchmark: wrote %s", future.result())
+            except Exception as e:  # reported below, with the others
+                log.error("benchmark %s failed: %s: %s", futures[future], type(e).__name__, e)
+                failed.append(f"{futures[future]} ({type(e).__name__}: {e})")
+    except BaseException:
+        # Ctrl-C or a dying parent: drop the queued jobs and stop the running ones now (their
+        # JSONs are written only when complete, so nothing half-done is left behind).
+        for process in list(getattr(pool, "_processes", {}).values()):
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+    if failed:
+        raise RuntimeError("benchmarks failed: " + "; ".join(failed))
 
 
 if __name__ == "__main__":

@@ -50,7 +50,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half))
+    # Exact at the ends: rounding can leave centre - half a hair above 0 at 0 successes.
+    low = 0.0 if successes == 0 else 100.0 * max(0.0, centre - half)
+    high = 100.0 if successes == n else 100.0 * min(1.0, centre + half)
+    return (low, high)
 
 
 def aggregate(result: dict[str, Any]) -> dict[str, Any]:
@@ -121,9 +124,11 @@ CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], tuple[str, ...] | None, str 
         TURN_TASKS,
         None,
     ),
-    ("no noise injection < branched", "branched", "no_noise", TOWNS, None, None),
+    # "most in town2": the two towns side by side.
+    ("no noise injection < branched, in town1", "branched", "no_noise", ("town1",), None, None),
     ("no noise injection < branched, in town2", "branched", "no_noise", ("town2",), None, None),
     ("no augmentation < branched, in town2", "branched", "no_augmentation", ("town2",), None, None),
+    ("no augmentation < branched, held-out weathers", "branched", "no_augmentation", TOWNS, None, "test"),
     (
         "no augmentation < branched, town2 held-out weathers",
         "branched",
@@ -157,23 +162,33 @@ def sign_test_by_pose(a: Outcomes, b: Outcomes) -> tuple[int, int, float]:
     independent draws: per pose (town, task, route), which row completed it under more weathers;
     an exact two-sided sign test over the poses where they differ (ties dropped). Returns (poses
     where a did better, poses where b did better, p)."""
-    score: dict[tuple[str, str, str], int] = {}
+    # A pose is (town, route_id): navigation_dynamic drives the navigation poses again.
+    score: dict[tuple[str, str], int] = {}
     for key, success in a.items():
-        pose = key[:3]
+        pose = (key[0], key[2])
         score[pose] = score.get(pose, 0) + int(success) - int(b[key])
     better = sum(v > 0 for v in score.values())
     worse = sum(v < 0 for v in score.values())
     return better, worse, mcnemar_exact(better, worse)
 
 
-def paired_claims(out: Path) -> list[dict[str, Any]]:
+def paired_claims(out: Path, rows: tuple[str, ...]) -> list[dict[str, Any]]:
     """Each claim of `CLAIMS` whose two rows were benchmarked on its episodes: the episodes only
     the better row completes, only the worse one does, the exact McNemar p-value, and the same
     question asked per start-goal pose (`sign_test_by_pose`)."""
     claims = []
     for claim, better, worse, towns, tasks, split in CLAIMS:
+        if better not in rows or worse not in rows:
+            continue  # a row this run did not benchmark
         a, b = _outcomes(out, better, towns, tasks, split), _outcomes(out, worse, towns, tasks, split)
-        if not a or b is None or a.keys() != b.keys():
+        if not a or not b or a.keys() != b.keys():
+            # Said, not dropped: e.g. a profile without held-out weathers cannot test that claim.
+            why = (
+                "no such episodes in this profile" if not a or not b else "the rows drove different episodes"
+            )
+            claims.append(
+                dict(claim=claim, episodes=0, untested=why, supported=False, supported_by_poses=False)
+            )
             continue
         only_a = sum(a[k] and not b[k] for k in a)
         only_b = sum(b[k] and not a[k] for k in a)
@@ -189,7 +204,7 @@ def paired_claims(out: Path) -> list[dict[str, Any]]:
                 only_worse=only_b,
                 p=p,
                 supported=bool(p < 0.05 and only_a > only_b),
-                poses=len({k[:3] for k in a}),
+                poses=len({(k[0], k[2]) for k in a}),
                 poses_better=poses_better,
                 poses_worse=poses_worse,
                 p_poses=p_poses,
@@ -242,7 +257,7 @@ def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str
     return {
         "profile": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(profile).items()},
         "agents": agents,
-        "claims": paired_claims(out),
+        "claims": paired_claims(out, rows),
         "timings_s": timings,
         "note": "success_rate in %, km_per_infraction = km driven / infractions of any kind (null: none)",
     }
@@ -307,6 +322,9 @@ def table_markdown(results: dict[str, Any]) -> str:
             "|---|---:|---:|---:|---:|---:|---:|---:|---|",
         ]
         for c in results["claims"]:
+            if c.get("untested"):
+                lines.append(f"| {c['claim']} | not tested: {c['untested']} |" + " — |" * 7)
+                continue
             lines.append(
                 f"| {c['claim']} | {c['episodes']} | {c['better_success']:.0f}% / {c['worse_success']:.0f}% "
                 f"| {c['only_better']} | {c['only_worse']} | {c['p']:.2g} "
@@ -355,13 +373,13 @@ def _task_table(results: dict[str, Any], order: list[str]) -> list[str]:
 def _weather_table(results: dict[str, Any], order: list[str]) -> list[str]:
     """Success per weather in each town (training weathers first, then held-out ones), and per
     split where a town has both."""
-    expert = results["agents"]["expert"]
     columns = []
     for town in TOWNS:
-        by_weather = (expert[town] or {}).get("by_weather", {})
-        ordered = sorted(by_weather, key=lambda w: (by_weather[w]["split"] != "train", w))
-        columns += [(town, "weather", w, by_weather[w]["split"]) for w in ordered]
-        splits = (expert[town] or {}).get("by_split", {})
+        cells = [entry[town] or {} for entry in results["agents"].values()]
+        by_weather = {w: c["split"] for cell in cells for w, c in cell.get("by_weather", {}).items()}
+        ordered = sorted(by_weather, key=lambda w: (by_weather[w] != "train", w))
+        columns += [(town, "weather", w, by_weather[w]) for w in ordered]
+        splits = sorted({s for cell in cells for s in cell.get("by_split", {})}, key=lambda s: s != "train")
         if len(splits) > 1:
             columns += [(town, "split", s, s) for s in splits]
     if not columns:
@@ -400,7 +418,9 @@ def plot_success(results: dict[str, Any], path: Path) -> None:
         cells = [results["agents"][a][town] or {} for a in agents]
         ours = [c.get("success_rate", math.nan) for c in cells]  # NaN: not benchmarked
         lo, hi = zip(*(c.get("success_wilson95", (math.nan, math.nan)) for c in cells), strict=True)
-        errors = [np.subtract(ours, lo), np.subtract(hi, ours)]  # the 95 % Wilson interval
+        errors = np.clip(
+            [np.subtract(ours, lo), np.subtract(hi, ours)], 0.0, None
+        )  # the 95 % Wilson interval
         ax.bar(x + (k - 0.5) * 0.38, ours, 0.38, color=color, label=f"ours, {town} (95 % interval)")
         ax.errorbar(x + (k - 0.5) * 0.38, ours, yerr=errors, fmt="none", ecolor="0.3", capsize=3, lw=1)
         paper = [PAPER[a][k] if a in PAPER else math.nan for a in agents]

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from lerobot_cil.cli import main
 
 
@@ -31,3 +33,10 @@ def test_main_job_collects_trains_and_benchmarks(tmp_path, capsys):
 def test_cli_rejects_unknown_subcommands(capsys):
     assert main(["fly"]) == 2
     assert "unknown subcommand 'fly'" in capsys.readouterr().err
+
+
+def test_a_wrong_weather_is_refused_before_any_work(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["demo", f"--output={tmp_path}", "--weathers=train,monsoon"])
+    assert "--weathers must list train, test or weathers by name" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing collected

@@ -124,6 +124,10 @@ def test_wilson_interval_on_known_values():
     lo, hi = wilson_interval(0, 32)
     assert lo == 0.0 and round(hi, 1) == 10.7
     assert wilson_interval(32, 32)[1] == 100.0 and round(wilson_interval(32, 32)[0], 1) == 89.3
+    # Exactly 0 and 100 at the ends for any n (at 0 of 108, rounding once left 1.7e-16 %, and
+    # the success plot's error bars refused the negative length).
+    for n in range(1, 200):
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 100.0
 
 
 def test_aggregate_counts_per_task_and_cars_that_never_started():
@@ -189,13 +193,25 @@ def test_paired_claims_compare_the_same_episodes(tmp_path):
     for town in ("town1", "town2"):
         write("branched", town, [True] * 6 + [False] * 2)
         write("non_conditional", town, [False] * 6 + [True, False])
-    (claim,) = [c for c in paired_claims(tmp_path) if "non-conditional" in c["claim"]]
+    rows = ("branched", "non_conditional")
+    (claim,) = [c for c in paired_claims(tmp_path, rows) if "non-conditional" in c["claim"]]
     assert (claim["episodes"], claim["only_better"], claim["only_worse"]) == (16, 12, 2)
     assert math.isclose(claim["p"], mcnemar_exact(12, 2)) and claim["supported"]
     # One weather per pose here, so the pose-level test sees the same split.
     assert (claim["poses"], claim["poses_better"], claim["poses_worse"]) == (16, 12, 2)
     assert claim["supported_by_poses"]
-    assert not [c for c in paired_claims(tmp_path) if "command input" in c["claim"]]  # not benchmarked
+    assert not [c for c in paired_claims(tmp_path, rows) if "command input" in c["claim"]]  # not benchmarked
+    # A claim the profile cannot test is said, not dropped: here no held-out weathers, and a row
+    # that drove other episodes.
+    write("no_augmentation", "town1", [True] * 8)
+    write("no_augmentation", "town2", [True] * 7)
+    claims = {c["claim"]: c for c in paired_claims(tmp_path, (*rows, "no_augmentation"))}
+    assert (
+        claims["no augmentation < branched, held-out weathers"]["untested"]
+        == "no such episodes in this profile"
+    )
+    assert claims["no augmentation < branched, in town2"]["untested"] == "the rows drove different episodes"
+    assert not claims["no augmentation < branched, in town2"]["supported"]
 
 
 def test_the_pose_level_test_counts_a_pose_once_whatever_its_weathers():
@@ -257,6 +273,31 @@ def test_tiny_profile_end_to_end(tiny_run):
     assert "| 88% / 64% |" in next(t for t in table if t.startswith("| Ours branched |"))
 
 
+def test_every_agent_of_a_run_drove_the_same_episodes(tiny_run):
+    # What the paired tests rest on, read from the run's own JSONs: the same poses, weathers and
+    # routes for every row and the expert, and settings that differ only by who drove.
+    def episodes(agent, town):
+        bench = json.loads((tiny_run / "bench" / agent / f"{town}.json").read_text())
+        keys = [
+            (e["task"], e["route_id"], e["weather"], e["split"], round(e["route_length_m"], 6))
+            for e in bench["episodes"]
+        ]
+        return keys, bench["settings"]
+
+    for town in ("town1", "town2"):
+        reference, expert = episodes("expert", town)
+        assert len(set(reference)) == len(reference) == 4
+        for row in reproduce.PROFILES["tiny"].rows:
+            keys, settings = episodes(row, town)
+            assert keys == reference, row
+            assert {k for k in settings if settings[k] != expert.get(k)} == {
+                "agent",
+                "model",
+                "dtype",
+                "backend",
+            }
+
+
 def test_the_benchmark_command_drives_a_goal_conditional_checkpoint(tiny_run, tmp_path):
     """Its state columns come from the checkpoint: [speed, command, goal.x, goal.y] here."""
     from lerobot_cil.sim import benchmark
@@ -272,7 +313,7 @@ def test_the_benchmark_command_drives_a_goal_conditional_checkpoint(tiny_run, tm
     assert json.loads(output.read_text())["results"]["test"]["straight"]["episodes"] == 2
 
 
-def test_second_run_resumes_without_redoing_any_stage(tiny_run, monkeypatch):
+def test_second_run_resumes_without_redoing_any_stage(tiny_run, monkeypatch, caplog):
     def must_not_run(*args, **kwargs):
         raise AssertionError("a finished stage ran again")
 
@@ -280,12 +321,33 @@ def test_second_run_resumes_without_redoing_any_stage(tiny_run, monkeypatch):
 
     monkeypatch.setattr(collect, "main", must_not_run)
     monkeypatch.setattr(reproduce.subprocess, "Popen", must_not_run)  # lerobot-train
-    monkeypatch.setattr(reproduce, "benchmark_agent", must_not_run)
+    # The benchmarks run in worker processes, where a patched benchmark_agent would not reach:
+    # the stage must find nothing to do.
+    monkeypatch.setattr(reproduce, "run_benchmarks", lambda jobs, workers: jobs and must_not_run())
     checkpoint = reproduce.checkpoint_of(tiny_run / "train" / "branched") / "model.safetensors"
     before = checkpoint.stat().st_mtime_ns
     assert reproduce.main(["--profile=tiny", f"--output={tiny_run}"]) == 0
     assert checkpoint.stat().st_mtime_ns == before
     assert (tiny_run / "table.md").exists()
+    # Each stage says what it found (at INFO, whatever a LeRobot import did to the root logger).
+    assert "train branched: done" in caplog.text and "benchmark expert in town1: done" in caplog.text
+
+
+def test_parallel_benchmarks_report_every_failure_and_keep_the_rest(tmp_path):
+    # Two worker processes: a good job (the expert) and one whose checkpoint does not exist; the
+    # good one's JSON is written, and the stage fails naming the bad one.
+    profile = reproduce.PROFILES["tiny"]
+    good = tmp_path / "expert.json"
+    settings = reproduce.benchmark_settings("town1", None, profile, 0, None)
+    bad = tmp_path / "missing.json"
+    missing = tmp_path / "no_such_checkpoint"
+    bad_settings = {**settings, "agent": str(missing), "dtype": "float32", "backend": "torch"}
+    with pytest.raises(RuntimeError, match=r"missing\.json"):
+        reproduce.run_benchmarks(
+            [(good, settings, None, "cpu"), (bad, bad_settings, missing, "cpu")], workers=2
+        )
+    assert json.loads(good.read_text())["settings"]["agent"] == "expert"
+    assert not bad.exists()
 
 
 def test_a_folder_of_another_profile_is_refused(tiny_run, capsys):
@@ -428,3 +490,13 @@ def test_the_standard_profile_has_the_episodes_for_a_10_point_interval():
         low, high = wilson_interval(n // 2, n)
         assert (high - low) / 2 <= 10.0, (town, n)
     assert set(p.rows) == set(reproduce.ROWS)
+
+
+def test_the_training_key_holds_no_absolute_path():
+    # A moved checkout or output folder must not make resume delete and retrain finished rows.
+    p = reproduce.PROFILES["standard"]
+    key = json.dumps(reproduce.train_key("branched", p, {"collect": ["--seed=0"]}))
+    assert str(RECIPES.parent) not in key and "DATA" in key
+    assert reproduce.train_key("branched", p, {}) != reproduce.train_key(
+        "shallow", p, {}
+    )  # the recipe counts

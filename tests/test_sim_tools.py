@@ -174,22 +174,55 @@ def test_benchmark_with_a_policy_checkpoint(checkpoint, tmp_path):
     assert (result["settings"]["backend"], result["settings"]["dtype"]) == ("torch", "float32")
 
 
-def test_benchmark_on_onnxruntime_drives_as_torch_does_under_a_named_weather(checkpoint, tmp_path):
-    # The same episode with the network in onnxruntime (float32 graph, parity 1e-4): the same
-    # drive to within float noise; a weather given by name keeps its own split.
-    results = {}
-    for backend in ("torch", "onnxruntime"):
-        output = tmp_path / f"{backend}.json"
-        argv = [f"--policy.path={checkpoint}", "--town=town1", "--episodes_per_task=1", "--tasks=straight"]
-        rc = benchmark.main(
-            [*argv, "--weathers=wet_sunset", f"--policy.inference_backend={backend}", f"--output={output}"]
-        )
-        assert rc == 0
-        results[backend] = json.loads(output.read_text())
-    assert results["onnxruntime"]["settings"]["backend"] == "onnxruntime"
-    (a,), (b,) = results["torch"]["episodes"], results["onnxruntime"]["episodes"]
-    assert (a["weather"], a["split"]) == (b["weather"], b["split"]) == ("wet_sunset", "test")
-    assert abs(a["distance_m"] - b["distance_m"]) < 0.05 * max(1.0, a["distance_m"])
+def test_benchmark_on_onnxruntime_acts_as_torch_does_under_a_named_weather(checkpoint, tmp_path):
+    from lerobot_cil.sim.agents import PolicyAgent
+    from lerobot_cil.sim.render import TownRenderer
+    from lerobot_cil.sim.town import make_town
+    from lerobot_cil.sim.weather import weather
+    from lerobot_cil.sim.world import Simulation
+
+    # The agent's action through onnxruntime (float32 graph) is torch's, frame by frame.
+    torch_agent = PolicyAgent(str(checkpoint), "cpu", "float32", "torch")
+    onnx_agent = PolicyAgent(str(checkpoint), "cpu", "float32", "onnxruntime")
+    town = make_town("town1")
+    plan = benchmark.benchmark_plan(town, ("one_turn",), 1, 0, ("clear_noon",))
+    renderer = TownRenderer(town, torch_agent.cameras)
+    renderer.set_weather(weather("clear_noon"))
+    try:
+        sim = Simulation(town, plan[0].route, seed=0, renderer=renderer)
+        for agent in (torch_agent, onnx_agent):
+            agent.reset(sim)
+        for _ in range(20):
+            a, b = torch_agent.act(sim), onnx_agent.act(sim)
+            assert np.allclose(a, b, atol=1e-3), (a, b)
+            sim.step(*a)
+    finally:
+        renderer.close()
+    assert onnx_agent.policy._onnx_runner is not None and torch_agent.policy._onnx_runner is None
+    # From the command line: the JSON says which ran; a weather given by name keeps its split.
+    output = tmp_path / "onnx.json"
+    argv = [
+        f"--policy.path={checkpoint}",
+        "--episodes_per_task=1",
+        "--tasks=straight",
+        "--weathers=wet_sunset",
+    ]
+    assert benchmark.main([*argv, "--policy.inference_backend=onnxruntime", f"--output={output}"]) == 0
+    result = json.loads(output.read_text())
+    assert (result["settings"]["backend"], result["settings"]["dtype"]) == ("onnxruntime", "float32")
+    ((episode),) = result["episodes"]
+    assert (episode["weather"], episode["split"]) == ("wet_sunset", "test")
+
+
+def test_benchmark_refuses_onnxruntime_in_bfloat16(checkpoint, capsys):
+    argv = [
+        f"--policy.path={checkpoint}",
+        "--policy.inference_backend=onnxruntime",
+        "--policy.dtype=bfloat16",
+    ]
+    with pytest.raises(SystemExit):
+        benchmark.main(argv)
+    assert "runs the float32 graph" in capsys.readouterr().err
 
 
 def test_benchmark_with_the_expert(tmp_path):

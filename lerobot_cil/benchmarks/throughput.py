@@ -48,6 +48,7 @@ from tqdm import tqdm
 
 from lerobot_cil.cli import bool_flag
 from lerobot_cil.contract import CAMERA_NAMES, STATE_KEY
+from lerobot_cil.machine import available_cores
 from lerobot_cil.policies.precision import cpu_model_and_flags, peak_flops
 
 logger = logging.getLogger(__name__)
@@ -217,9 +218,7 @@ def machine_facts(device: torch.device) -> dict[str, Any]:
         "torch": torch.__version__,
         "lerobot": importlib.metadata.version("lerobot"),
         "torch_threads": torch.get_num_threads(),
-        "cpu_cores_available": len(os.sched_getaffinity(0))
-        if hasattr(os, "sched_getaffinity")
-        else os.cpu_count(),
+        "cpu_cores_available": available_cores(),
         "cpu_model": model,
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         # What makes bfloat16 autocast fast on a CPU: AMX tiles, or at least AVX512-BF16.

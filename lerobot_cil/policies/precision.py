@@ -66,7 +66,7 @@ def peak_flops(device: str | torch.device, dtype: str) -> tuple[float | None, st
     where the clock is unknown): cores x clock x FLOPs per cycle and core of its best unit."""
     if torch.device(device).type != "cpu":
         return None, "no peak derived for this device"
-    import os
+    from lerobot_cil.machine import available_cores
 
     flags = cpu_model_and_flags()[1]
     units = ("amx_bf16", "avx512_bf16", "avx512f", "avx2") if dtype == "bfloat16" else ("avx512f", "avx2")
@@ -74,7 +74,7 @@ def peak_flops(device: str | torch.device, dtype: str) -> tuple[float | None, st
     ghz = _cpu_ghz()
     if unit is None or ghz is None:
         return None, "no peak derived: unknown vector unit or clock"
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    cores = available_cores()
     per_cycle = _FLOPS_PER_CYCLE[unit]
     peak = cores * ghz * 1e9 * per_cycle
     return peak, f"{cores} cores x {ghz:.2f} GHz (cpu MHz) x {per_cycle} FLOP/cycle ({unit})"

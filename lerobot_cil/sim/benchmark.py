@@ -101,15 +101,13 @@ def benchmark_plan(
             rng = np.random.default_rng([seed, TASKS.index(key)])
             poses[key] = task_poses(town, key, episodes_per_task, rng)
     plan = []
-    for split in splits:
-        for weather_name in weather_names(split):
-            for task in tasks:
-                for k, route in enumerate(poses[pose_set(task)]):
-                    route_id = f"{pose_set(task)}-{k:03d}"
-                    spec = EpisodeSpec(
-                        task, route, route_id, weather_name, split_of(weather_name), seed * 100_003 + k
-                    )
-                    plan.append(spec)
+    # Each weather once, even if two entries name it ("train,clear_noon").
+    for weather_name in dict.fromkeys(w for split in splits for w in weather_names(split)):
+        for task in tasks:
+            for k, route in enumerate(poses[pose_set(task)]):
+                route_id = f"{pose_set(task)}-{k:03d}"
+                seed_k = seed * 100_003 + k
+                plan.append(EpisodeSpec(task, route, route_id, weather_name, split_of(weather_name), seed_k))
     return plan
 
 
@@ -373,6 +371,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     known = ("train", "test", *TRAIN_WEATHERS, *TEST_WEATHERS)
     if not args.split_list or any(s not in known for s in args.split_list):
         parser.error(f"--weathers must list train, test or weathers by name ({', '.join(known[2:])})")
+    if args.backend == "onnxruntime" and args.dtype != "float32":
+        parser.error(
+            "--policy.inference_backend=onnxruntime runs the float32 graph: use --policy.dtype=float32"
+        )
     args.task_list = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
     bad = [t for t in args.task_list if t not in TASKS]
     if bad or not args.task_list:
