@@ -30,10 +30,11 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
 - `quick`: a 2-core CPU in about an hour; far below the paper's scale (5 k frames, 900 steps of
   batch 32 with lighter dropout, 4 straight and 4 one-turn poses per town, each under the 4
   training weathers), so expect the ordering of the rows to be noisy.
-- `standard`: the experiment for a 2-core CPU, about 95 minutes quiet (arithmetic above it):
+- `standard`: the experiment for a 2-core CPU, 93 minutes measured on a quiet one (sized by the
+  arithmetic above it; recipes/RESULTS.md has the run):
   3 x 14 k frames, 1,500 steps of batch 32 per row, 6 poses per task (straight, one_turn,
   navigation) and town, each under all 6 weathers: 108 episodes per row and town, enough for
-  95 % intervals of at most +-10 points and paired tests of the paper's claims.
+  per-town 95 % intervals of at most +-9.3 points and paired tests of the paper's claims.
 - `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps),
   7 x 100 k steps of batch 120, 50 navigation poses with traffic per town and row under the 4
   training weathers. Duration,
@@ -466,7 +467,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="quick",
         choices=list(PROFILES),
         help="tiny: the test's seconds; quick: a 2-core CPU, under an hour; standard: a 2-core CPU, "
-        "about 95 minutes, rows told apart; full: the paper's scale, a GPU",
+        "93 minutes measured, 108 paired episodes per town; full: the paper's scale, a GPU",
     )
     parser.add_argument("--output", required=True, help="folder for data, runs, results (reused to resume)")
     parser.add_argument("--rows", default=None, help=f"comma-separated, from {','.join(ROWS)}")

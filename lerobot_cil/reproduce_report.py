@@ -137,6 +137,7 @@ CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], tuple[str, ...] | None, str 
         None,
         "test",
     ),
+    ("shallow < branched, in town1", "branched", "shallow", ("town1",), None, None),
     ("shallow < branched, in town2", "branched", "shallow", ("town2",), None, None),
 )
 
