@@ -16,7 +16,7 @@ from lerobot_cil.truck.testing import ROVER_PARAM_FILE, wait_until
 mavutil = import_mavutil()
 IGNORE_8 = [65535] * 8
 ZERO_10 = [0] * 10
-HOLD, MANUAL = 4, 0
+HOLD, MANUAL, AUTO = 4, 0, 10
 
 
 class Client:
@@ -150,6 +150,58 @@ def test_modes_and_arming_by_command(rover, client):
     assert not rover.armed and rover.servo_outputs()[2] == 1500
     hb = client.recv("HEARTBEAT")
     assert hb is not None and not hb.base_mode & 128 and hb.custom_mode == MANUAL
+
+
+def test_arming_and_disarming_from_the_steering_input_as_rover_does():
+    """RC_Channels::rudder_arm_disarm_check, on a rover that is not started (its clock is ours):
+    steering beyond 4000 of ±4500 (RC1: 1948 µs, past the 30 µs dead zone) at zero throttle
+    for 3 s arms; full left for 3 s disarms (ARMING_RUDDER 2) with the motors idle."""
+    rover = FakeRover(radio={1: 1500, 3: 1500, 8: 1800}, armed=False, mode="MANUAL")
+
+    def hold(ch1: int, ch3: int, seconds: float, t0: float) -> float:
+        rover.set_radio(1, ch1)
+        rover.set_radio(3, ch3)
+        t = t0
+        while t <= t0 + seconds:
+            rover.rc_in(now=t)
+            t += 0.02
+        return t
+
+    t = hold(2000, 1540, 3.5, 0.0)  # throttle not at zero: no arming
+    assert not rover.armed
+    t = hold(1947, 1500, 3.5, t)  # 3995 of 4500: not far enough
+    assert not rover.armed
+    t = hold(1948, 1500, 2.9, t)
+    assert not rover.armed
+    t = hold(1948, 1500, 0.2, t)
+    assert rover.armed and rover.log[-1] == "Throttle armed"
+    t = hold(1000, 1700, 3.5, t)  # full left while driving: no disarm
+    assert rover.armed
+    t = hold(1000, 1500, 3.1, t)
+    assert not rover.armed and rover.log[-1] == "Throttle disarmed"
+    rover.mode = AUTO
+    t = hold(2000, 1500, 3.5, t)  # not from a mode that drives itself
+    assert not rover.armed
+    rover.mode = HOLD
+    t = hold(2000, 1500, 3.5, t)  # HOLD is no autopilot mode
+    assert rover.armed
+    rover.set_param("ARMING_RUDDER", 1)  # arming only
+    hold(1000, 1500, 3.5, t)
+    assert rover.armed
+
+
+def test_a_steering_override_arms_a_disarmed_rover_too():
+    """The arming channel is the steering input, which is the override while one is active."""
+    with FakeRover(radio={1: 1500, 3: 1500, 8: 1800}, armed=False, mode="MANUAL", heartbeat_s=0.2) as rover:
+        c = Client(rover.port)
+        try:
+            end = time.monotonic() + fake_autopilot.RUDDER_ARM_S + 0.5
+            while time.monotonic() < end and not rover.armed:
+                c.override([2000, 65535, 1500, *IGNORE_8[3:], *ZERO_10])
+                time.sleep(0.02)
+            assert rover.armed
+        finally:
+            c.close()
 
 
 def test_the_mode_switch_acts_only_when_it_moves():

@@ -161,7 +161,7 @@ def _junk_frames(rng: random.Random, mav, count: int) -> tuple[bytes, dict[str, 
     1 time in 256: MAVLink's own limit. So the cut frames carry the radio's real values, and
     one that slips through changes nothing (the robot would act on it as on any other)."""
     mavlink = import_mavutil().mavlink
-    good = mav.heartbeat_encode(10, 3, 1, 0, 4).pack(mav)
+    good = mav.heartbeat_encode(10, 3, 1 | 128, 0, 4).pack(mav)  # as the rover's own: armed, MANUAL
     foreign = mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
     kinds = dict.fromkeys(("random", "truncated", "bad_crc", "wrong_sysid"), 0)
     radio = [RADIO.get(ch, 0) for ch in range(1, 19)]

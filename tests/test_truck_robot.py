@@ -20,7 +20,7 @@ from lerobot_cil.noise import TriangularNoiseConfig
 from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasChannels, TraxxasRobotConfig
 from lerobot_cil.truck.config_traxxas_rc import TraxxasRCConfig
-from lerobot_cil.truck.fake_autopilot import FakeRover, read_param_file
+from lerobot_cil.truck.fake_autopilot import RUDDER_ARM_S, FakeRover, read_param_file
 from lerobot_cil.truck.frame_server import FrameServer, pattern_source
 from lerobot_cil.truck.mavlink_link import MavlinkURLError
 from lerobot_cil.truck.telemetry import ROVER_MODES
@@ -309,6 +309,40 @@ def test_after_a_stop_the_companion_goes_quiet_so_arduPilot_sees_a_dead_transmit
             lambda: rover.failsafe_radio and rover.mode == ROVER_MODES["HOLD"], 0.5 + 0.2 + SLACK_S
         )
     robot.disconnect()
+
+
+def test_nothing_is_overridden_while_disarmed_so_the_policy_cannot_arm_the_truck():
+    """ArduPilot arms from its steering input held right at zero throttle for 3 s (ARMING_RUDDER),
+    and that input is the companion's override: while disarmed the companion sends nothing, so a
+    policy steering hard right at a standstill cannot arm the truck, and the driver's stick can.
+    A disarm while driving is a stop that latches, as HOLD does."""
+    hard_right = {"steering.pos": 1.0, "throttle.pos": 0.0}
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2, armed=False) as rover:
+        robot = make_robot(rover, watchdog_s=1.0)
+        robot.connect()
+        with driving(robot, hard_right) as faults:
+            time.sleep(RUDDER_ARM_S + 0.5)
+            assert not rover.armed and rover.received == []
+            assert robot.disengaged == f"{safety.DISARMED}: the autopilot is disarmed"
+            assert robot.get_observation()[TAKEOVER_COLUMN] == 1.0
+            rover.set_radio(1, 2000)  # the driver arms with the steering stick
+            assert wait_until(lambda: rover.armed, RUDDER_ARM_S + SLACK_S)
+            rover.set_radio(1, 1500)
+            # Disarmed since connect: the arming hands over, no re-engaging needed.
+            assert wait_until(lambda: rover.overridden() == [1, 3] and rover.rc_in()[0] == 2000, SLACK_S)
+            assert robot.get_observation()[TAKEOVER_COLUMN] == 0.0
+            rover.set_armed(False)  # the ground station disarms
+            assert wait_until(lambda: released(rover), 0.2 + robot.config.safe_neutral_s + SLACK_S)
+            assert robot.safety_events[-1][1].startswith(safety.DISARMED)
+            rover.set_armed(True)
+            time.sleep(0.5)
+            assert released(rover) and robot.disengaged.startswith(safety.DISARMED)  # latched
+            rover.set_radio(7, 1000)  # the engage switch down and up hands back
+            time.sleep(0.3)
+            rover.set_radio(7, 2000)
+            assert wait_until(lambda: rover.overridden() == [1, 3], SLACK_S)
+        assert faults == []
+        robot.disconnect()
 
 
 @pytest.mark.parametrize("reengage_after_s", [0.0, 0.3])
@@ -641,6 +675,12 @@ def test_the_mode_switch_at_hold_stops_the_companion_even_while_the_mode_stays_m
         ({"RC_OPTIONS": 34}, r"RC_OPTIONS is 34, with bit 1 set: Ignore MAVLink Overrides.*RC_OPTIONS 32"),
         ({"RC_OPTIONS": 33}, r"bit 0 set: Ignore RC Receiver"),
         ({"MODE_CH": 0}, r"MODE_CH is 0: the autopilot has no mode switch"),
+        (
+            {"MODE_CH": 16},
+            r"MODE_CH is 16: the autopilot has no mode switch \(ArduPilot ignores 16 and above\)",
+        ),
+        ({"FS_THR_ENABLE": 0}, r"FS_THR_ENABLE is 0: ArduPilot's radio failsafe is off.*FS_THR_ENABLE 1"),
+        ({"FS_ACTION": 0}, r"FS_ACTION is 0: a failsafe stops nothing.*FS_ACTION 2"),
     ],
 )
 def test_connect_refuses_a_radio_calibration_or_override_setting_it_cannot_drive_with(params, message):

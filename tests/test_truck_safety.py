@@ -58,6 +58,7 @@ def test_the_release_is_repeated_for_a_while_then_nothing_is_sent():
     # release for ever would keep its own radio failsafe from seeing a dead receiver.
     s = SafetySupervisor(NEUTRAL, watchdog_s=0.25, safe_neutral_s=0.25)
     s.drive({1: 1700, 3: 1600}, 0.0)
+    assert s.tick(0.01) == {1: 1700, 3: 1600}
     assert s.tick(0.3) == NEUTRAL  # watchdog at 0.3: neutral until 0.55
     assert s.tick(0.56) == s.tick(0.56 + safety.RELEASE_FOR_S - 0.01) == {1: None, 3: None}
     assert s.tick(0.561 + safety.RELEASE_FOR_S) is None and s.tick(60.0) is None
@@ -78,6 +79,24 @@ def test_the_release_is_repeated_for_a_while_then_nothing_is_sent():
         1: None,
         3: None,
     }
+
+
+def test_a_stop_while_nothing_is_overridden_sends_nothing():
+    # An action that arrives during a driver-level stop (a disarmed truck, say) was never sent:
+    # there is nothing to make safe, and neutral would override the driver's own sticks.
+    s = SafetySupervisor(NEUTRAL, watchdog_s=0.25, safe_neutral_s=0.25)
+    disarmed = f"{safety.DISARMED}: the autopilot is disarmed"
+    s.drive({1: 1700, 3: 1600}, 0.0)
+    assert all(s.tick(t, blocked=disarmed) is None for t in (0.0, 0.1, 0.2))
+    assert s.events == []
+    s.drive({1: 1700, 3: 1600}, 0.3)
+    assert s.tick(0.31) == {1: 1700, 3: 1600}
+    assert s.tick(0.32, blocked=disarmed) == NEUTRAL  # now it was driving: neutral, then release
+    # A stop's neutral that ends before any new action lets go at once (the stale action is
+    # dropped): left alone, ArduPilot would hold the neutral for RC_OVERRIDE_TIME.
+    assert s.tick(0.4) == {1: None, 3: None}
+    assert s.tick(0.41 + safety.RELEASE_FOR_S) is None
+    assert [reason for _, reason in s.events] == [disarmed]
 
 
 def test_overrides_are_confirmed_by_what_rc_channels_reports():

@@ -83,6 +83,16 @@ def servo(sitl: Sitl, output: int) -> int:
     return sitl.state().servo_outputs[output - 1]
 
 
+def assert_radio_failsafe_holds(sitl: Sitl) -> None:
+    """ArduPilot announces "Radio Failsafe" and holds, within 0.5 s without input, FS_TIMEOUT
+    (1.5 s) and a second of slack. The STATUSTEXT leaves through a queue, the HEARTBEAT on its
+    own schedule: either may arrive first, so both are waited for."""
+    assert sitl.wait(
+        lambda s: s.custom_mode == HOLD and any(t == "Radio Failsafe" for _, _, t in s.statustexts),
+        0.5 + 1.5 + 1.0,
+    ), (sitl.state().custom_mode, sitl.statustexts()[-5:])
+
+
 def test_rover_param_loads_into_arduPilot_as_written():
     """Every name in hardware/ardupilot/rover.param exists in Rover 4.7 and takes its value; and
     INITIAL_MODE HOLD lasts only until the receiver is heard (the switch then sets the mode)."""
@@ -251,12 +261,8 @@ def test_receiver_failsafe_and_rssi_reported_by_arduPilot(caplog):
                 time.sleep(0.02)
         assert rc(sitl, 1) == STICK and robot.disengaged.startswith(safety.RECEIVER_FAILSAFE)
         assert "below FS_THR_VALUE 910" in caplog.text
-        # Released, ArduPilot sees 900 µs on channel 3 itself: radio failsafe, HOLD. Its
-        # STATUSTEXT leaves through a queue and may arrive after the HEARTBEAT in HOLD.
-        assert sitl.wait(
-            lambda s: s.custom_mode == HOLD and any(t == "Radio Failsafe" for _, _, t in s.statustexts),
-            0.5 + 1.5 + 1.0,
-        ), (sitl.state().custom_mode, sitl.statustexts()[-5:])
+        # Released, ArduPilot sees 900 µs on channel 3 itself: radio failsafe, HOLD.
+        assert_radio_failsafe_holds(sitl)
     # SITL's receiver reports RSSI 0 once an RSSI source is set
     with truck(params={"RSSI_TYPE": 3}) as sitl, connected(sitl) as robot:
         drive(robot, 0.5, {"steering.pos": 0.6, "throttle.pos": 0.0})
@@ -274,10 +280,25 @@ def test_a_transmitter_that_dies_after_the_companion_let_go_trips_arduPilot_s_ra
         assert sitl.wait(lambda s: s.rc_channels[0] == STICK, cfg.watchdog_s + cfg.safe_neutral_s + SLACK_S)
         time.sleep(safety.RELEASE_FOR_S + 0.1)
         sitl.set_param("SIM_RC_FAIL", 1)
-        assert sitl.wait(
-            lambda s: s.custom_mode == HOLD and any(t == "Radio Failsafe" for _, _, t in s.statustexts),
-            0.5 + 1.5 + 1.0,  # no input for 0.5 s, then FS_TIMEOUT
-        ), (sitl.state().custom_mode, sitl.statustexts()[-5:])
+        assert_radio_failsafe_holds(sitl)
+
+
+def test_the_companion_cannot_arm_the_truck_through_its_steering_override_but_the_driver_can():
+    """Rover arms from its steering input (ARMING_RUDDER, 2 by default) held past 0.89 of full
+    lock at zero throttle for 3 s, and that input is the companion's override. Disarmed, the
+    companion sends nothing: a policy steering hard right at a standstill arms nothing, while
+    the driver's stick, which ArduPilot then reads, still arms it."""
+    with truck(arm=False) as sitl:
+        assert sitl.wait(lambda s: any(t == "ArduPilot Ready" for _, _, t in s.statustexts), 15.0)
+        with connected(sitl, watchdog_s=1.0) as robot:
+            drive(robot, 4.0, {"steering.pos": 1.0, "throttle.pos": 0.0})
+            assert not sitl.state().armed, sitl.statustexts()[-5:]
+            assert rc(sitl, 1) == STICK and robot.disengaged.startswith(safety.DISARMED)
+            sitl.transmitter.set(1, 2000)  # the driver: full right, throttle centred
+            assert sitl.wait(lambda s: s.armed, 3.0 + 2.0), sitl.statustexts()[-5:]
+            sitl.transmitter.set(1, STICK)
+            drive(robot, 1.5, {"steering.pos": 0.6, "throttle.pos": 0.0})  # armed: it drives
+            assert rc(sitl, 1) == 1800
 
 
 def test_speed_from_the_wheel_encoder_without_gps():

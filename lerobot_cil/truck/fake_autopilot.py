@@ -17,7 +17,7 @@ source and checked against its SITL (tests/test_truck_sitl.py):
 - Failsafes (Rover/failsafe.cpp): an event must last FS_TIMEOUT s; then FS_ACTION is taken and
   all overrides are cleared, but not in HOLD or RTL (unless FS_OPTIONS bit 0). The GCS failsafe
   (FS_GCS_ENABLE) fires FS_GCS_TIMEOUT s after GCS was last seen, never before it was seen once.
-- The mode switch (MODE_CH, 6 positions onto MODE1..MODE6) acts only when its position changes
+- The mode switch (MODE_CH 1..15, 6 positions onto MODE1..MODE6) acts only when its position changes
   (after 200 ms of debounce) and only with valid RC input: a mode set over MAVLink stays until
   the switch is moved. At boot the mode is INITIAL_MODE until the switch's first valid reading,
   which counts as a change.
@@ -32,6 +32,10 @@ source and checked against its SITL (tests/test_truck_sitl.py):
   that ATTITUDE and VFR_HUD.heading report.
 - Parameters by name (PARAM_REQUEST_READ / PARAM_SET / PARAM_VALUE; an unknown name gets no
   answer). `firmware=(4, 6, 0)` or older uses the pre-4.7 names SYSID_THISMAV / SYSID_MYGCS.
+- Arming from the sticks (RC_Channels::rudder_arm_disarm_check, ARMING_RUDDER, 2 on Rover):
+  the steering input (RCMAP_ROLL, an override too) beyond 4000 of its ±4500 for 3 s arms, with
+  the throttle input at zero (RC_OPTIONS bit 5) and in a mode that is no autopilot mode; below
+  -4000 for 3 s disarms (ARMING_RUDDER 2) while the motors are idle. "Throttle armed/disarmed".
 - Modes via MAV_CMD_DO_SET_MODE / SET_MODE, arming via MAV_CMD_COMPONENT_ARM_DISARM, stream
   rates via MAV_CMD_SET_MESSAGE_INTERVAL, AUTOPILOT_VERSION via MAV_CMD_REQUEST_MESSAGE, all
   acknowledged with COMMAND_ACK; failsafes announced in STATUSTEXT as ArduPilot words them.
@@ -84,6 +88,13 @@ RC_CHANNELS_FIELDS = 18
 FAILSAFE_THROTTLE, FAILSAFE_GCS = 1, 4  # Rover/defines.h failsafe_event bits
 # RC_OPTIONS bits (RC_Channels::Option)
 IGNORE_RECEIVER, IGNORE_OVERRIDES, IGNORE_FAILSAFE = 1 << 0, 1 << 1, 1 << 2
+ARMING_CHECK_THROTTLE = 1 << 5
+RUDDER_ARM_AT = 4000  # |steering control_in| beyond this, of ±4500 (RC_Channels.cpp)...
+RUDDER_ARM_S = 3.0  # ...for this long arms (right) or disarms (left)
+STEERING_RANGE, THROTTLE_RANGE = 4500, 100  # Rover/radio.cpp: set_angle(SERVO_MAX), set_angle(100)
+# Rover's modes that drive themselves (Mode::is_autopilot_mode): no arming from the sticks there.
+# LOITER 5, FOLLOW 6, DOCK 8, CIRCLE 9, AUTO 10, RTL 11, SMART_RTL 12, GUIDED 15.
+AUTOPILOT_MODES = {5, 6, 8, 9, 10, 11, 12, 15}
 SWITCH_DEBOUNCE_S = 0.2
 RADIO_TIMEOUT_S = 0.5  # Rover/radio.cpp: no valid RC input for this long is a radio failsafe
 WHEELBASE_M = 0.5  # the heading model's truck (a Traxxas Maxx is ~0.35 m; close enough)
@@ -120,6 +131,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "SERVO1_FUNCTION": 26,
     "SERVO3_FUNCTION": 70,
     "ARMING_CHECK": 1,
+    "ARMING_RUDDER": 2,  # Rover's default: arm and disarm from the steering stick
 }
 # Renamed in ArduPilot 4.7 (new: old).
 RENAMED_IN_4_7 = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS"}
@@ -218,9 +230,11 @@ class FakeRover:
         self._fs_bits = 0
         self._fs_triggered = 0
         self._fs_start = 0.0
+        self._rudder_since: float | None = None  # RC_Channels::rudder_arm_timer
         # `mode` given: the switch was read (the vehicle is where it, MAVLink or a failsafe put
         # it); only moving the switch changes it.
-        switch = mode_switch_position(self._radio[int(self.params["MODE_CH"]) - 1])
+        channel = self._mode_channel()
+        switch = mode_switch_position(self._radio[channel - 1]) if channel else None
         self._switch_position = switch if mode is not None else None
         self._switch_pending: tuple[int, float] | None = None
         self._intervals = {
@@ -305,6 +319,11 @@ class FakeRover:
         with self._lock:
             self._radio[channel - 1] = pwm
 
+    def set_armed(self, armed: bool) -> None:
+        """Arm or disarm as a ground station or a failsafe would."""
+        with self._lock:
+            self._set_armed(armed)
+
     def set_param(self, name: str, value: float) -> None:
         with self._lock:
             self.params[name] = float(value)
@@ -372,6 +391,49 @@ class FakeRover:
                 self._radio_in[i] = self._override[i]
             elif self._receiver_seen and not options & IGNORE_RECEIVER:
                 self._radio_in[i] = self._last_receiver[i]
+        self._rudder_arm_disarm_check(now)
+
+    def _control_in(self, channel: int, high: int) -> int:
+        """RC_Channel::pwm_to_angle_dz_trim, truncated to an integer as control_in is."""
+        pwm, p = self._radio_in[channel - 1], self.params
+        low_us, trim, high_us = (int(p[f"RC{channel}_{k}"]) for k in ("MIN", "TRIM", "MAX"))
+        dz = int(p[f"RC{channel}_DZ"])
+        sign = -1 if p[f"RC{channel}_REVERSED"] else 1
+        pwm = max(low_us, min(high_us, pwm))
+        if pwm > trim + dz and high_us != trim + dz:
+            return int(sign * high * (pwm - trim - dz) / (high_us - trim - dz))
+        if pwm < trim - dz and low_us != trim - dz:
+            return int(sign * high * (pwm - trim + dz) / (trim - dz - low_us))
+        return 0
+
+    def _rudder_arm_disarm_check(self, now: float) -> None:
+        """RC_Channels::rudder_arm_disarm_check, run on every new RC input."""
+        kind = int(self.params["ARMING_RUDDER"])
+        if kind == 0:
+            return
+        steering = self._control_in(int(self.params["RCMAP_ROLL"]), STEERING_RANGE)
+        throttle = self._control_in(int(self.params["RCMAP_THROTTLE"]), THROTTLE_RANGE)
+        checks_throttle = int(self.params.get("RC_OPTIONS", 0)) & ARMING_CHECK_THROTTLE
+        if abs(steering) <= RUDDER_ARM_AT or (checks_throttle and steering > 0 and throttle != 0):
+            self._rudder_since = None
+            return
+        if self._rudder_since is None:
+            self._rudder_since = now
+            return
+        if now - self._rudder_since < RUDDER_ARM_S:
+            return
+        self._rudder_since = None
+        if steering > 0 and not self.armed and self.mode not in AUTOPILOT_MODES and not self.failsafe:
+            self._set_armed(True)
+        elif steering < 0 and kind == 2 and self.armed:
+            idle = not (self.mode == ROVER_MODES["MANUAL"] and throttle != 0)  # AP_MotorsUGV::active
+            if idle:
+                self._set_armed(False)
+
+    def _set_armed(self, armed: bool) -> None:
+        if armed != self.armed:
+            self.armed = armed
+            self._statustext(MAV_SEVERITY_INFO, "Throttle armed" if armed else "Throttle disarmed")
 
     def _is_gcs(self, sysid: int) -> bool:
         low = int(self.params[self.gcs_sysid_param])
@@ -403,8 +465,16 @@ class FakeRover:
             2 * math.pi
         ) - math.pi
 
+    def _mode_channel(self) -> int | None:
+        """RC_Channels::flight_mode_channel: MODE_CH 1..15, anything else is no mode switch."""
+        channel = int(self.params["MODE_CH"])
+        return channel if 1 <= channel < NUM_RC_CHANNELS else None
+
     def _read_mode_switch(self, now: float) -> None:
-        position = mode_switch_position(self._radio_in[int(self.params["MODE_CH"]) - 1])
+        channel = self._mode_channel()
+        if channel is None:
+            return
+        position = mode_switch_position(self._radio_in[channel - 1])
         if position is None or position == self._switch_position:
             self._switch_pending = None
             return
@@ -436,7 +506,7 @@ class FakeRover:
             self._override = [0] * NUM_RC_CHANNELS  # RC_Channels::clear_overrides()
             action = int(self.params["FS_ACTION"])
             if action == 5:  # Terminate
-                self.armed = False
+                self._set_armed(False)
             elif action != 0:  # Hold; RTL, SmartRTL and Loiter need a position the fake lacks -> Hold
                 self.mode = ROVER_MODES["HOLD"]
 
@@ -563,7 +633,7 @@ class FakeRover:
             if msg.param1 >= 0.5 and self.failsafe and int(msg.param2) != 21196:
                 result = MAV_RESULT_DENIED
             else:
-                self.armed = msg.param1 >= 0.5
+                self._set_armed(msg.param1 >= 0.5)
         elif msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
             names = {v: k for k, v in MSG_ID.items()}
             name = names.get(int(msg.param1))

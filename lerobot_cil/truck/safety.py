@@ -1,17 +1,18 @@
 """What the truck is sent on each control tick, and why: the safety logic, free of I/O.
 
 Driving needs a fresh, finite action, a live autopilot that applies our overrides, working
-cameras, a heard transmitter, the driving mode and the driver's consent (no takeover, the engage
-switch up). When any of that fails, the truck gets neutral (straight, no throttle) for
+cameras, a heard transmitter, an armed autopilot in the driving mode and the driver's consent (no
+takeover, the engage switch up). When any of that fails, the truck gets neutral (straight, no throttle) for
 `safe_neutral_s` and then the overrides are released, so ArduPilot falls back to the
 transmitter's sticks; after `RELEASE_FOR_S` of releases the companion sends no overrides at all.
-Nothing is overridden before the first action arrives.
+Nothing is overridden before the first action that may drive, and a stop while nothing is
+overridden sends nothing (no neutral over the driver's sticks).
 
 Three kinds of stop:
 - faults (camera, autopilot or link lost, overrides ignored, I/O thread failed or stalled) latch until
   disconnect, and the robot raises an error that says why on the next call;
-- driver-level stops (takeover, transmitter lost, the mode switch leaving the driving mode)
-  latch until the driver re-engages on purpose (`Engagement`);
+- driver-level stops (takeover, transmitter lost, the mode switch leaving the driving mode, the
+  autopilot disarmed) latch until the driver re-engages on purpose (`Engagement`);
 - action stops (no new action: watchdog; a NaN action) end with the next good action.
 """
 
@@ -34,6 +35,7 @@ TAKEOVER = "driver takeover"
 RC_LOST = "RC telemetry lost"
 RECEIVER_FAILSAFE = "receiver failsafe"
 NOT_DRIVING_MODE = "autopilot not in the driving mode"
+DISARMED = "autopilot disarmed"
 ENGAGE_SWITCH_OFF = "engage switch off"
 DISCONNECT = "disconnect"
 
@@ -83,14 +85,16 @@ class SafetySupervisor:
         self.rejected: str | None = None  # the last action was refused (NaN); cleared by a good one
         self.safe_reason: str | None = None
         self.safe_since: float | None = None
-        self.released_since: float | None = None  # the first release of this safe state
+        # Whether the last pulses sent were an override (an action or a stop's neutral), and
+        # when the release after it began: a stop makes safe only what was overridden.
+        self.overriding = False
+        self.released_since: float | None = None
+        self.drove = False  # whether any action has been sent to the truck yet
         self.events: list[tuple[float, str]] = []  # (time, reason) each time the safe state is entered
-        self.drove = False  # nothing to make safe before the first action
 
     def drive(self, pulses: dict[int, int], now: float) -> None:
         self.target = Target(dict(pulses), now)
         self.rejected = None
-        self.drove = True
 
     def reject(self, reason: str, now: float) -> None:
         self.rejected = reason
@@ -122,34 +126,39 @@ class SafetySupervisor:
         skips the neutral phase (a takeover: the driver is steering already).
         """
         reason = self.reason(now, blocked)
-        if reason is not None and not self.drove:
-            return None  # never overridden: the radio is in control already
         if reason is None:
             self._leave_safe(now)
-            if self.target is None:
-                return None  # nothing commanded yet: leave the radio in control
-            return dict(self.target.pulses)
-        if self.safe_reason != reason:
-            if self.safe_reason is None:
-                self.safe_since = now
-                then = "overrides released" if release_at_once else "neutral, then overrides released"
-                logger.warning("truck safe state (%s): %s", reason, then)
-            else:
-                logger.warning("truck safe state now because of: %s", reason)
-            self.safe_reason = reason
-            self.events.append((now, reason))
-        assert self.safe_since is not None
-        if (
-            not release_at_once
-            and self.released_since is None
-            and now - self.safe_since < self.safe_neutral_s
-        ):
-            return dict(self.neutral)
-        if self.released_since is None:
-            self.released_since = now
-        if now - self.released_since < RELEASE_FOR_S:
+            if self.target is not None:
+                self.overriding, self.released_since, self.drove = True, None, True
+                return dict(self.target.pulses)
+            if self.overriding:  # a stop's neutral, ended before a new action came: let go
+                self.overriding, self.released_since = False, now
+        else:
+            if self.drove:  # before the first drive there is nothing to report
+                self._enter_safe(reason, now, release_at_once)
+            if self.overriding:
+                assert self.safe_since is not None
+                if not release_at_once and now - self.safe_since < self.safe_neutral_s:
+                    return dict(self.neutral)
+                self.overriding, self.released_since = False, now
+        if self.released_since is not None and now - self.released_since < RELEASE_FOR_S:
             return dict.fromkeys(self.neutral)
-        return None  # released: ArduPilot's own radio failsafe watches the receiver again
+        return None  # the radio is in control: ArduPilot's own radio failsafe watches it
+
+    def _enter_safe(self, reason: str, now: float, release_at_once: bool) -> None:
+        if self.safe_reason == reason:
+            return
+        if self.safe_reason is None:
+            self.safe_since = now
+            if self.overriding:
+                then = "overrides released" if release_at_once else "neutral, then overrides released"
+            else:
+                then = "nothing was overridden"
+            logger.warning("truck safe state (%s): %s", reason, then)
+        else:
+            logger.warning("truck safe state now because of: %s", reason)
+        self.safe_reason = reason
+        self.events.append((now, reason))
 
     def _leave_safe(self, now: float) -> None:
         if self.safe_reason is not None:
@@ -159,7 +168,6 @@ class SafetySupervisor:
                 self.target = None
         self.safe_reason = None
         self.safe_since = None
-        self.released_since = None
 
 
 class Held:
@@ -195,8 +203,8 @@ class TakeoverDetector:
 class Engagement:
     """Whether the driver lets the companion drive.
 
-    A driver-level stop latches: after a takeover, a lost transmitter or the mode switch leaving
-    the driving mode, the companion keeps its hands off until the driver hands back on purpose:
+    A driver-level stop latches: after a takeover, a lost transmitter, the mode switch leaving
+    the driving mode or a disarm, the companion keeps its hands off until the driver hands back on purpose:
     the engage switch flipped down and up again, or, without one, sticks centred for
     `reengage_after_s` (if > 0). The engage switch down is also a plain "hands off".
     """

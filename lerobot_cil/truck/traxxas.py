@@ -4,9 +4,11 @@ Observation: the cameras, `speed.vel` (wheel encoder or groundspeed, `speed_sour
 `command.pos` from the transmitter's command switch, and, as diagnostics, `steering_noise.pos`
 (steering noise this frame's action gets) and `takeover.pos` (1 while the companion is not
 driving because of the driver or the radio: takeover, engage switch down, transmitter lost,
-mode switch at HOLD) and `heading.pos` (compass degrees from the autopilot's attitude). Action: `steering.pos`, `throttle.pos` in [-1, 1], turned into pulses that
-the link's I/O thread re-sends at `control_rate_hz`; on every tick `SafetySupervisor` decides
-whether they may be sent (see safety.py for the stops and what ends each).
+mode switch at HOLD, autopilot disarmed) and `heading.pos` (compass degrees from the
+autopilot's attitude). Action: `steering.pos`, `throttle.pos` in [-1, 1], turned into pulses
+that the link's I/O thread re-sends at `control_rate_hz`; on every tick `SafetySupervisor`
+decides whether they may be sent (see safety.py for the stops and what ends each). Nothing is
+overridden while the autopilot is disarmed: the steering input is ArduPilot's arming channel.
 """
 
 import logging
@@ -55,6 +57,7 @@ PARAMS_READ = (
     "SYSID_MYGCS",  # before 4.7
     "RC_OVERRIDE_TIME",
     "RC_OPTIONS",
+    "FS_ACTION",
     "FS_THR_ENABLE",
     "FS_THR_VALUE",
     "FS_GCS_ENABLE",
@@ -73,6 +76,7 @@ RC_OPTIONS_IGNORE_RECEIVER_FAILSAFE = 2  # bit 2: frames flagged failsafe are us
 # ArduPilot's radio calibration of an RC input channel (RCn_*), read for the overridden ones.
 CALIBRATION_PARAMS = ("MIN", "TRIM", "MAX", "DZ", "REVERSED")
 RANGE_TOLERANCE_US = 20  # robot low/high vs RCn_MIN/MAX: beyond this the scaling differs visibly
+MODE_CH_MAX = 15  # RC_Channels::flight_mode_channel: MODE_CH 16 (NUM_RC_CHANNELS) is no switch
 MODE_SWITCH_DEBOUNCE_S = 0.1  # a 3-position switch passes other positions on its way
 STALL_PERIODS = 10  # no I/O-thread wake-up for this many control periods (at least STALL_MIN_S)...
 STALL_MIN_S = 0.3  # ...is a stuck thread; under load it still wakes every period or two
@@ -112,7 +116,7 @@ def gcs_sysid(params: dict[str, float]) -> tuple[str, int, int] | None:
 def mode_switch_selects(params: dict[str, float], state: VehicleState) -> str | None:
     """The mode the mode switch's position selects (MODE_CH, MODE1..6), or None if unknown."""
     channel = int(params.get("MODE_CH", 0))
-    if not 1 <= channel <= 16 or not is_valid_pulse(state.rc_channels[channel - 1]):
+    if not 1 <= channel <= MODE_CH_MAX or not is_valid_pulse(state.rc_channels[channel - 1]):
         return None
     position = mode_switch_position(state.rc_channels[channel - 1])
     mode = params.get(f"MODE{position + 1}") if position is not None else None
@@ -173,10 +177,12 @@ def mode_problem(cfg: TraxxasRobotConfig, params: dict[str, float], state: Vehic
     MANUAL could not stop the truck until moved away and back."""
     wanted = cfg.mode.upper() if cfg.mode is not None else "MANUAL"
     channel = int(params.get("MODE_CH", 0))
-    if not 1 <= channel <= 16:
+    if not 1 <= channel <= MODE_CH_MAX:
         return (
-            f"MODE_CH is {channel}: the autopilot has no mode switch, so the driver could not stop "
-            f"the truck with one. Set MODE_CH 8 and MODE1 4 (HOLD) (hardware/ardupilot/rover.param)"
+            f"MODE_CH is {channel}: the autopilot has no mode switch"
+            + (" (ArduPilot ignores 16 and above)" if channel > MODE_CH_MAX else "")
+            + ", so the driver could not stop the truck with one. Set MODE_CH 8 and MODE1 4 (HOLD) "
+            "(hardware/ardupilot/rover.param)"
         )
     pulse = state.rc_channels[channel - 1]
     switch = mode_switch_selects(params, state)
@@ -246,6 +252,7 @@ class TraxxasRobot(Robot):
         self._readback = safety.OverrideReadback(cfg.override_check_s)
         self._switch_away = safety.Held(MODE_SWITCH_DEBOUNCE_S)
         self._rc_seen = False
+        self._armed_seen = False
 
     # ---------------------------------------------------------------- features
     @cached_property
@@ -352,7 +359,14 @@ class TraxxasRobot(Robot):
         self._warned.clear()
         self._link = link
         link.set_control(self._control_tick, self._neutral, cfg.safe_neutral_s, self._next_deadline)
-        logger.info("%s connected on %s (mode %s)", self, cfg.mavlink_url, link.state().mode_name)
+        state = link.state()
+        logger.info(
+            "%s connected on %s (mode %s, %s)",
+            self,
+            cfg.mavlink_url,
+            state.mode_name,
+            "armed" if state.armed else "disarmed: the companion drives once the autopilot is armed",
+        )
 
     def _check_autopilot(self, link: MavlinkLink) -> dict[str, float]:
         """Refuse an autopilot that would ignore us or that the driver could not stop."""
@@ -392,8 +406,9 @@ class TraxxasRobot(Robot):
 
     @staticmethod
     def _check_override_settings(params: dict[str, float]) -> None:
-        """Refused: settings under which overrides cannot work or never let go, or the transmitter
-        is ignored. Warned: settings that only make the stop after a companion crash slower."""
+        """Refused: settings under which overrides cannot work or never let go, the transmitter
+        is ignored, or a lost transmitter stops nothing. Warned: settings that only make the stop
+        after a companion crash slower."""
         override_time = params.get("RC_OVERRIDE_TIME")
         if override_time is not None and override_time <= 0:
             what = "ignores all RC overrides" if override_time == 0 else "never lets an override expire"
@@ -416,6 +431,19 @@ class TraxxasRobot(Robot):
                     f"RC_OPTIONS is {options}, with bit {bit} set: {meaning}. Clear it: RC_OPTIONS "
                     f"{options & ~(1 << bit)} (hardware/ardupilot/rover.param)"
                 )
+        # Without these, a transmitter lost while the driver drives by hand leaves the truck on
+        # the last sticks: nothing but ArduPilot watches the receiver then.
+        if params.get("FS_THR_ENABLE", 1) == 0:
+            raise TruckSetupError(
+                "FS_THR_ENABLE is 0: ArduPilot's radio failsafe is off, so a transmitter lost while "
+                "the driver drives leaves the truck on the last sticks. Set FS_THR_ENABLE 1 "
+                "(hardware/ardupilot/rover.param)"
+            )
+        if params.get("FS_ACTION", 2) == 0:
+            raise TruckSetupError(
+                "FS_ACTION is 0: a failsafe stops nothing (a lost transmitter or a dead companion "
+                "leaves the truck driving). Set FS_ACTION 2, Hold (hardware/ardupilot/rover.param)"
+            )
         if not params.get("FS_GCS_ENABLE", 1):
             logger.warning(
                 "FS_GCS_ENABLE is 0: if this computer dies while the driver is not holding the sticks, "
@@ -562,6 +590,14 @@ class TraxxasRobot(Robot):
         self._rc_seen = True
         rc = state.rc_channels
         switch_up = None if ch.engage_switch is None else rc[ch.engage_switch - 1] >= ENGAGE_SWITCH_UP_US
+        if not state.armed:
+            # No override while disarmed: ArduPilot's steering input is its arming channel
+            # (ARMING_RUDDER, 2 on Rover), and past 0.89 of full lock at zero throttle for 3 s it
+            # arms. Released, that channel is the driver's stick again, which may arm. Latches
+            # once the truck was seen armed (a disarm is a stop); disarmed since connect, it
+            # ends with the arming.
+            return f"{safety.DISARMED}: the autopilot is disarmed", self._armed_seen, False, switch_up
+        self._armed_seen = True
         if not self._drives_in(state.mode_name):
             return f"{safety.NOT_DRIVING_MODE}: the autopilot is in {state.mode_name}", True, False, switch_up
         # The switch moved to HOLD is ArduPilot's to act on; the switch sitting away from the
@@ -600,7 +636,9 @@ class TraxxasRobot(Robot):
                     f"{safety.RECEIVER_FAILSAFE}: channel {channel} ({name}) reads {pulse} µs (no "
                     f"receiver pulses, or nothing mapped there: see --robot.channels)"
                 )
-        threshold = self._params.get("FS_THR_VALUE") if self._params.get("FS_THR_ENABLE", 1) else None
+        # The receiver's failsafe position, whether or not ArduPilot acts on it (connect() refuses
+        # FS_THR_ENABLE 0; the threshold is what the receiver was set up against).
+        threshold = self._params.get("FS_THR_VALUE")
         channel = self.config.channels.stick_throttle
         if threshold is not None and state.rc_channels[channel - 1] < threshold:
             return (
