@@ -169,7 +169,7 @@ def test_arming_and_disarming_from_the_steering_input_as_rover_does():
 
     t = hold(2000, 1540, 3.5, 0.0)  # throttle not at zero: no arming
     assert not rover.armed
-    t = hold(1947, 1500, 3.5, t)  # 3995 of 4500: not far enough
+    t = hold(1947, 1500, 3.5, t)  # 3992 of 4500: not far enough
     assert not rover.armed
     t = hold(1948, 1500, 2.9, t)
     assert not rover.armed
@@ -186,8 +186,38 @@ def test_arming_and_disarming_from_the_steering_input_as_rover_does():
     t = hold(2000, 1500, 3.5, t)  # HOLD is no autopilot mode
     assert rover.armed
     rover.set_param("ARMING_RUDDER", 1)  # arming only
-    hold(1000, 1500, 3.5, t)
+    t = hold(1000, 1500, 3.5, t)
     assert rover.armed
+    rover.set_armed(False)
+    rover.set_radio(4, 1540)  # the lateral input (the throttle stick's copy) off neutral
+    t = hold(2000, 1500, 3.5, t)
+    assert not rover.armed and rover.log[-1] == "Arm: Yaw (RC4) is not neutral"
+    rover.set_param("ARMING_CHECK", 0)
+    hold(2000, 1500, 3.5, t)
+    assert rover.armed
+
+
+def test_arming_by_command_is_refused_off_neutral_or_in_radio_failsafe_unless_forced():
+    with FakeRover(radio={1: 1500, 3: 1500, 4: 1500, 8: 1800}, armed=False, mode="MANUAL") as rover:
+        c = Client(rover.port)
+        try:
+
+            def arm(force: bool = False) -> int:
+                c.conn.mav.command_long_send(1, 1, 400, 0, 1, 21196 if force else 0, 0, 0, 0, 0, 0)
+                return c.recv("COMMAND_ACK").result
+
+            c.override([1700, *IGNORE_8[1:], *ZERO_10])  # the companion steering
+            assert wait_until(lambda: rover.overridden() == [1], 1.0)
+            assert arm() == 2 and rover.log[-1] == "Arm: Roll (RC1) is not neutral"
+            c.override([0, *IGNORE_8[1:], *ZERO_10])
+            assert wait_until(lambda: rover.overridden() == [], 1.0)
+            rover.radio_lost = True  # no input for 0.5 s refuses arming, before FS_TIMEOUT (1.5 s)
+            time.sleep(fake_autopilot.RADIO_TIMEOUT_S + 0.2)
+            assert not rover.failsafe and arm() == 2
+            assert rover.log[-1] == "Arm: Radio failsafe on" and not rover.armed
+            assert arm(force=True) == 0 and rover.armed
+        finally:
+            c.close()
 
 
 def test_a_steering_override_arms_a_disarmed_rover_too():

@@ -318,31 +318,49 @@ def test_nothing_is_overridden_while_disarmed_so_the_policy_cannot_arm_the_truck
     A disarm while driving is a stop that latches, as HOLD does."""
     hard_right = {"steering.pos": 1.0, "throttle.pos": 0.0}
     with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2, armed=False) as rover:
-        robot = make_robot(rover, watchdog_s=1.0)
+        robot = make_robot(rover, watchdog_s=1.0, takeover_hold_s=0.05)
         robot.connect()
         with driving(robot, hard_right) as faults:
             time.sleep(RUDDER_ARM_S + 0.5)
             assert not rover.armed and rover.received == []
             assert robot.disengaged == f"{safety.DISARMED}: the autopilot is disarmed"
-            assert robot.get_observation()[TAKEOVER_COLUMN] == 1.0
-            rover.set_radio(1, 2000)  # the driver arms with the steering stick
-            assert wait_until(lambda: rover.armed, RUDDER_ARM_S + SLACK_S)
-            rover.set_radio(1, 1500)
-            # Disarmed since connect: the arming hands over, no re-engaging needed.
-            assert wait_until(lambda: rover.overridden() == [1, 3] and rover.rc_in()[0] == 2000, SLACK_S)
+            # Nobody drives a disarmed truck: no intervention in the recording.
             assert robot.get_observation()[TAKEOVER_COLUMN] == 0.0
+            rover.set_radio(1, 2000)  # the driver arms with the steering stick, which the
+            rover.set_radio(2, 2000)  # transmitter mixes onto the copy too
+            assert wait_until(lambda: rover.armed, RUDDER_ARM_S + SLACK_S)
+            time.sleep(0.5)  # the gesture still held: no takeover, the companion waits
+            assert released(rover) and robot.interventions == 0
+            assert robot.disengaged == f"{safety.DISARMED}: armed; waiting for centred sticks"
+            assert robot.get_observation()[TAKEOVER_COLUMN] == 0.0
+            rover.set_radio(1, 1500)
+            rover.set_radio(2, 1500)
+            # Disarmed since connect: the arming and centred sticks hand over, no re-engaging.
+            assert wait_until(lambda: rover.overridden() == [1, 3] and rover.rc_in()[0] == 2000, SLACK_S)
+            assert robot.get_observation()[TAKEOVER_COLUMN] == 0.0 and robot.interventions == 0
             rover.set_armed(False)  # the ground station disarms
             assert wait_until(lambda: released(rover), 0.2 + robot.config.safe_neutral_s + SLACK_S)
             assert robot.safety_events[-1][1].startswith(safety.DISARMED)
+            rover.set_radio(7, 1000)  # the engage switch down while disarmed...
+            time.sleep(0.3)
             rover.set_armed(True)
             time.sleep(0.5)
             assert released(rover) and robot.disengaged.startswith(safety.DISARMED)  # latched
-            rover.set_radio(7, 1000)  # the engage switch down and up hands back
-            time.sleep(0.3)
-            rover.set_radio(7, 2000)
+            assert robot.get_observation()[TAKEOVER_COLUMN] == 1.0  # armed: the sticks drive
+            rover.set_radio(7, 2000)  # ...and up once armed hands back
             assert wait_until(lambda: rover.overridden() == [1, 3], SLACK_S)
         assert faults == []
         robot.disconnect()
+
+
+def test_heartbeat_the_armed_state_and_the_mode_come_at_5_hz_at_least(rover):
+    """A disarm must be seen well inside the 3 s in which a steering override could arm again."""
+    slow = dict(telemetry_rate_hz=2.0, rc_timeout_s=1.5, override_check_s=1.5, vehicle_timeout_s=2.0)
+    robot = make_robot(rover, **slow)
+    robot.connect()
+    assert wait_until(lambda: rover.stream_interval("RC_CHANNELS") == pytest.approx(0.5), 1.0)
+    assert rover.stream_interval("HEARTBEAT") == pytest.approx(0.2)
+    robot.disconnect()
 
 
 @pytest.mark.parametrize("reengage_after_s", [0.0, 0.3])

@@ -20,6 +20,25 @@ def test_a_driver_stop_latches_until_the_engage_switch_goes_down_and_stays_up():
     assert e.update(0.8, None, switch_up=False, calm=True) == safety.ENGAGE_SWITCH_OFF  # a level, too
 
 
+def test_the_engage_switch_may_go_down_during_the_stop_but_only_a_flip_up_after_it_hands_back():
+    hold = f"{safety.NOT_DRIVING_MODE}: the autopilot is in HOLD"
+    e = Engagement(has_switch=True, reengage_after_s=0.0)
+    e.update(0.0, hold, switch_up=True, calm=False)
+    e.update(0.1, hold, switch_up=False, calm=False)  # down while in HOLD...
+    assert e.update(0.5, None, switch_up=False, calm=True) == hold  # ...MANUAL again, still down
+    assert e.update(0.6, None, switch_up=True, calm=True) == hold
+    assert e.update(0.85, None, switch_up=True, calm=True) is None  # up for 0.25 s: handed back
+    # Down and up again while the stop lasts is no hand-back: the switch must go down again.
+    e.update(1.0, hold, switch_up=True, calm=False)
+    e.update(1.1, hold, switch_up=False, calm=False)
+    e.update(1.2, hold, switch_up=True, calm=False)
+    assert e.update(2.0, None, switch_up=True, calm=True) == hold
+    assert e.update(2.5, None, switch_up=True, calm=True) == hold
+    e.update(2.6, None, switch_up=False, calm=True)
+    e.update(2.7, None, switch_up=True, calm=True)
+    assert e.update(2.95, None, switch_up=True, calm=True) is None
+
+
 def test_without_a_switch_only_a_timer_asked_for_hands_back():
     never = Engagement(has_switch=False, reengage_after_s=0.0)
     never.update(0.0, safety.TAKEOVER, switch_up=None, calm=False)

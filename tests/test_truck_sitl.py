@@ -294,11 +294,15 @@ def test_the_companion_cannot_arm_the_truck_through_its_steering_override_but_th
             drive(robot, 4.0, {"steering.pos": 1.0, "throttle.pos": 0.0})
             assert not sitl.state().armed, sitl.statustexts()[-5:]
             assert rc(sitl, 1) == STICK and robot.disengaged.startswith(safety.DISARMED)
-            sitl.transmitter.set(1, 2000)  # the driver: full right, throttle centred
+            sitl.transmitter.set(1, 2000)  # the driver: full right (and its copy), throttle centred
+            sitl.transmitter.set(2, 2000)
             assert sitl.wait(lambda s: s.armed, 3.0 + 2.0), sitl.statustexts()[-5:]
+            drive(robot, 0.5, {"steering.pos": 0.6, "throttle.pos": 0.0})
+            assert rc(sitl, 1) == 2000 and robot.interventions == 0  # the gesture is held: it waits
             sitl.transmitter.set(1, STICK)
-            drive(robot, 1.5, {"steering.pos": 0.6, "throttle.pos": 0.0})  # armed: it drives
-            assert rc(sitl, 1) == 1800
+            sitl.transmitter.set(2, 1500)
+            drive(robot, 1.0, {"steering.pos": 0.6, "throttle.pos": 0.0})  # armed, sticks centred
+            assert rc(sitl, 1) == 1800 and robot.interventions == 0
 
 
 def test_speed_from_the_wheel_encoder_without_gps():

@@ -35,7 +35,10 @@ source and checked against its SITL (tests/test_truck_sitl.py):
 - Arming from the sticks (RC_Channels::rudder_arm_disarm_check, ARMING_RUDDER, 2 on Rover):
   the steering input (RCMAP_ROLL, an override too) beyond 4000 of its ±4500 for 3 s arms, with
   the throttle input at zero (RC_OPTIONS bit 5) and in a mode that is no autopilot mode; below
-  -4000 for 3 s disarms (ARMING_RUDDER 2) while the motors are idle. "Throttle armed/disarmed".
+  -4000 for 3 s disarms (ARMING_RUDDER 2) with no throttle input forward and the motors idle.
+  Arming (sticks or command) is refused, with ArduPilot's "Arm: ..." text, during the radio
+  failsafe and with the lateral input (RCMAP_YAW), the throttle or, by command, the steering off
+  neutral (ARMING_CHECK not 0; MAV_CMD_COMPONENT_ARM_DISARM's force code skips the checks).
 - Modes via MAV_CMD_DO_SET_MODE / SET_MODE, arming via MAV_CMD_COMPONENT_ARM_DISARM, stream
   rates via MAV_CMD_SET_MESSAGE_INTERVAL, AUTOPILOT_VERSION via MAV_CMD_REQUEST_MESSAGE, all
   acknowledged with COMMAND_ACK; failsafes announced in STATUSTEXT as ArduPilot words them.
@@ -81,7 +84,7 @@ MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
 MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED = 0, 2, 3
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
-MAV_SEVERITY_WARNING, MAV_SEVERITY_INFO = 4, 6
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING, MAV_SEVERITY_INFO = 2, 4, 6
 MAV_PARAM_TYPE_REAL32 = 9
 NUM_RC_CHANNELS = 16  # ArduPilot's RC input; the override message carries 18
 RC_CHANNELS_FIELDS = 18
@@ -115,6 +118,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "FS_THR_VALUE": 910,
     "RCMAP_ROLL": 1,
     "RCMAP_THROTTLE": 3,
+    "RCMAP_YAW": 4,  # Rover's lateral input: unused by a car, but armed only at neutral
     "MODE_CH": 8,
     **{f"MODE{i}": 0 for i in range(1, 7)},
     "INITIAL_MODE": 0,
@@ -124,6 +128,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     **{f"RC{i}_{k}": v for i in range(1, 17) for k, v in (("MIN", 1100), ("TRIM", 1500), ("MAX", 1900))},
     **{f"RC{i}_{k}": 0 for i in range(1, 17) for k in ("REVERSED", "DZ")},
     **{f"RC{i}_{k}": v for i in (1, 3) for k, v in (("MIN", 1000), ("MAX", 2000), ("DZ", 30))},
+    "RC4_DZ": 30,  # Rover/radio.cpp gives its lateral input the same default dead zone
     "RSSI_TYPE": 0,
     "WENC_TYPE": 0,
     "WENC2_TYPE": 0,
@@ -319,6 +324,11 @@ class FakeRover:
         with self._lock:
             self._radio[channel - 1] = pwm
 
+    def stream_interval(self, name: str) -> float:
+        """Seconds between two messages of a stream, as asked for (SET_MESSAGE_INTERVAL)."""
+        with self._lock:
+            return self._intervals[name]
+
     def set_armed(self, armed: bool) -> None:
         """Arm or disarm as a ground station or a failsafe would."""
         with self._lock:
@@ -423,12 +433,42 @@ class FakeRover:
         if now - self._rudder_since < RUDDER_ARM_S:
             return
         self._rudder_since = None
-        if steering > 0 and not self.armed and self.mode not in AUTOPILOT_MODES and not self.failsafe:
-            self._set_armed(True)
-        elif steering < 0 and kind == 2 and self.armed:
-            idle = not (self.mode == ROVER_MODES["MANUAL"] and throttle != 0)  # AP_MotorsUGV::active
-            if idle:
-                self._set_armed(False)
+        # Disarming: AP_Arming::disarm, not with throttle up; AP_Arming_Rover::disarm, not while
+        # the motors are active (AP_MotorsUGV::active: armed with a throttle output).
+        motors_active = self.mode == ROVER_MODES["MANUAL"] and throttle != 0
+        if steering > 0 and not self.armed:
+            self._arm(rudder=True)
+        elif steering < 0 and kind == 2 and self.armed and throttle <= 0 and not motors_active:
+            self._set_armed(False)
+
+    def _arm_refusal(self, rudder: bool) -> str | None:
+        """Why ArduPilot would refuse to arm now, or None: of its checks, those a truck with the
+        companion can fail (AP_Arming_Rover::arm_checks, AP_Arming::rc_arm_checks and
+        manual_transmitter_checks)."""
+        if rudder and self.mode in AUTOPILOT_MODES:
+            return "Mode not rudder-armable"
+        if not int(self.params["ARMING_CHECK"]):
+            return None
+        if self._fs_bits & FAILSAFE_THROTTLE:
+            return "Radio failsafe on"
+        roll, lateral = int(self.params["RCMAP_ROLL"]), int(self.params["RCMAP_YAW"])
+        throttle = int(self.params["RCMAP_THROTTLE"])
+        if not rudder and self._control_in(roll, STEERING_RANGE) != 0:  # a rudder arm skips it
+            return f"Roll (RC{roll}) is not neutral"
+        if self._control_in(lateral, THROTTLE_RANGE) != 0:
+            return f"Yaw (RC{lateral}) is not neutral"
+        checks_throttle = int(self.params.get("RC_OPTIONS", 0)) & ARMING_CHECK_THROTTLE
+        if checks_throttle and self._control_in(throttle, THROTTLE_RANGE) != 0:
+            return f"Throttle (RC{throttle}) is not neutral"
+        return None
+
+    def _arm(self, rudder: bool, force: bool = False) -> bool:
+        refusal = None if force else self._arm_refusal(rudder)
+        if refusal is not None:
+            self._statustext(MAV_SEVERITY_CRITICAL, f"Arm: {refusal}")
+            return False
+        self._set_armed(True)
+        return True
 
     def _set_armed(self, armed: bool) -> None:
         if armed != self.armed:
@@ -630,10 +670,10 @@ class FakeRover:
             else:
                 result = MAV_RESULT_DENIED
         elif msg.command == MAV_CMD_COMPONENT_ARM_DISARM:
-            if msg.param1 >= 0.5 and self.failsafe and int(msg.param2) != 21196:
+            if msg.param1 < 0.5:
+                self._set_armed(False)
+            elif not self.armed and not self._arm(rudder=False, force=int(msg.param2) == 21196):
                 result = MAV_RESULT_DENIED
-            else:
-                self._set_armed(msg.param1 >= 0.5)
         elif msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
             names = {v: k for k, v in MSG_ID.items()}
             name = names.get(int(msg.param1))

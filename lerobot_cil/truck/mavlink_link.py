@@ -58,6 +58,9 @@ TELEMETRY_STREAMS = {
     "SYS_STATUS": 0.2,
     "GPS_RAW_INT": None,
 }
+# ...but never slower than this: HEARTBEAT carries the mode and the armed state, and a disarm must
+# be seen well inside the 3 s in which a steering override held right could arm the truck again.
+MIN_STREAM_HZ = {"HEARTBEAT": 5.0}
 # WHEEL_DISTANCE comes only in ArduPilot's EXTRA1 stream (it refuses SET_MESSAGE_INTERVAL for
 # it); REQUEST_DATA_STREAM sets that stream's rate on this port until the next reboot.
 MAV_DATA_STREAM_EXTRA1 = 10
@@ -400,6 +403,7 @@ class MavlinkLink:
         """Ask for the streams we read (MAV_CMD_SET_MESSAGE_INTERVAL, ArduPilot 4.0+)."""
         for name, fraction in TELEMETRY_STREAMS.items():
             rate = 2.0 if fraction is None else self.telemetry_rate_hz * fraction
+            rate = max(rate, MIN_STREAM_HZ.get(name, 0.0))
             self.command_long(MAV_CMD_SET_MESSAGE_INTERVAL, MSG_ID[name], 1e6 / rate)
         self.call(
             lambda mav: mav.request_data_stream_send(

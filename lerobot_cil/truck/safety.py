@@ -206,7 +206,8 @@ class Engagement:
     A driver-level stop latches: after a takeover, a lost transmitter, the mode switch leaving
     the driving mode or a disarm, the companion keeps its hands off until the driver hands back on purpose:
     the engage switch flipped down and up again, or, without one, sticks centred for
-    `reengage_after_s` (if > 0). The engage switch down is also a plain "hands off".
+    `reengage_after_s` (if > 0). The switch may go down while the stop lasts, but only a flip up
+    after it ended hands back. The engage switch down is also a plain "hands off".
     """
 
     def __init__(self, has_switch: bool, reengage_after_s: float, switch_debounce_s: float = 0.2):
@@ -236,6 +237,11 @@ class Engagement:
                     stop = f"{TAKEOVER} #{self.takeovers}"
                     self.latched = stop
                 logger.warning("%s: the companion stops driving, %s", stop, self.how_to_reengage())
+            elif self.latched is not None and switch_up is not None:
+                # The switch put down while the stop lasts (in HOLD, disarmed) counts if it is
+                # still down when the stop ends: the flip up after that hands back.
+                self._switch_was_down = not switch_up
+            self._up.update(False, now)
             self.reason = self.latched or stop
             return self.reason
         if self.latched is not None and not self._reengaged(now, switch_up, calm):

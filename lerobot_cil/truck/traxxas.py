@@ -4,7 +4,7 @@ Observation: the cameras, `speed.vel` (wheel encoder or groundspeed, `speed_sour
 `command.pos` from the transmitter's command switch, and, as diagnostics, `steering_noise.pos`
 (steering noise this frame's action gets) and `takeover.pos` (1 while the companion is not
 driving because of the driver or the radio: takeover, engage switch down, transmitter lost,
-mode switch at HOLD, autopilot disarmed) and `heading.pos` (compass degrees from the
+mode switch at HOLD; 0 while disarmed: nobody drives) and `heading.pos` (compass degrees from the
 autopilot's attitude). Action: `steering.pos`, `throttle.pos` in [-1, 1], turned into pulses
 that the link's I/O thread re-sends at `control_rate_hz`; on every tick `SafetySupervisor`
 decides whether they may be sent (see safety.py for the stops and what ends each). Nothing is
@@ -253,6 +253,7 @@ class TraxxasRobot(Robot):
         self._switch_away = safety.Held(MODE_SWITCH_DEBOUNCE_S)
         self._rc_seen = False
         self._armed_seen = False
+        self._disarm_stop = False  # the companion is off because the truck is (or was just) disarmed
 
     # ---------------------------------------------------------------- features
     @cached_property
@@ -590,13 +591,22 @@ class TraxxasRobot(Robot):
         self._rc_seen = True
         rc = state.rc_channels
         switch_up = None if ch.engage_switch is None else rc[ch.engage_switch - 1] >= ENGAGE_SWITCH_UP_US
-        if not state.armed:
+        sticks = (
+            cfg.stick_steering_pwm.from_pwm(rc[ch.stick_steering - 1]),
+            cfg.stick_throttle_pwm.from_pwm(rc[ch.stick_throttle - 1]),
+        )
+        calm = max(abs(sticks[0]), abs(sticks[1])) <= cfg.takeover_threshold
+        if not state.armed or (self._disarm_stop and not self._armed_seen and not calm):
             # No override while disarmed: ArduPilot's steering input is its arming channel
             # (ARMING_RUDDER, 2 on Rover), and past 0.89 of full lock at zero throttle for 3 s it
             # arms. Released, that channel is the driver's stick again, which may arm. Latches
             # once the truck was seen armed (a disarm is a stop); disarmed since connect, it
-            # ends with the arming.
-            return f"{safety.DISARMED}: the autopilot is disarmed", self._armed_seen, False, switch_up
+            # ends with the arming, once the sticks are centred (the gesture is no takeover).
+            self._disarm_stop = True
+            self._takeover.update(None, now)  # what the sticks did before does not carry over
+            why = "the autopilot is disarmed" if not state.armed else "armed; waiting for centred sticks"
+            return f"{safety.DISARMED}: {why}", self._armed_seen, False, switch_up
+        self._disarm_stop = False
         self._armed_seen = True
         if not self._drives_in(state.mode_name):
             return f"{safety.NOT_DRIVING_MODE}: the autopilot is in {state.mode_name}", True, False, switch_up
@@ -605,12 +615,7 @@ class TraxxasRobot(Robot):
         switch = mode_switch_selects(self._params, state)
         if self._switch_away.update(not self._drives_in(switch), now):
             return f"{safety.NOT_DRIVING_MODE}: the mode switch selects {switch}", True, False, switch_up
-        sticks = (
-            cfg.stick_steering_pwm.from_pwm(rc[ch.stick_steering - 1]),
-            cfg.stick_throttle_pwm.from_pwm(rc[ch.stick_throttle - 1]),
-        )
         moved = self._takeover.update(sticks, now) if self._detect_takeover() else False
-        calm = max(abs(sticks[0]), abs(sticks[1])) <= cfg.takeover_threshold
         return (safety.TAKEOVER if moved else None), True, calm, switch_up
 
     def _radio_fault(self, state: VehicleState, now: float) -> str | None:
@@ -776,7 +781,9 @@ class TraxxasRobot(Robot):
         if self.config.diagnostics_in_state:
             hands_off = self._engagement.reason is not None
             obs[NOISE_COLUMN] = 0.0 if hands_off else float(self._noise_value)  # noise the truck gets
-            obs[TAKEOVER_COLUMN] = 1.0 if hands_off else 0.0
+            # A disarmed truck is driven by nobody: no intervention, and its sticks (the arming
+            # gesture) no correction to learn from.
+            obs[TAKEOVER_COLUMN] = 1.0 if hands_off and not self._disarm_stop else 0.0
             obs[HEADING_COLUMN] = self._heading(state, now)
         if self.config.record_sticks:
             obs.update(zip(STICK_COLUMNS, self._sticks(state, now), strict=True))
