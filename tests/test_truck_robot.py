@@ -26,6 +26,7 @@ from lerobot_cil.truck.mavlink_link import MavlinkURLError
 from lerobot_cil.truck.telemetry import ROVER_MODES
 from lerobot_cil.truck.testing import ROVER_PARAM_FILE, drive_until, wait_until, zmq_cameras
 from lerobot_cil.truck.traxxas import (
+    CENTRED_AFTER_ARMING_S,
     NOISE_COLUMN,
     TAKEOVER_COLUMN,
     CameraFault,
@@ -335,8 +336,10 @@ def test_nothing_is_overridden_while_disarmed_so_the_policy_cannot_arm_the_truck
             assert robot.get_observation()[TAKEOVER_COLUMN] == 0.0
             rover.set_radio(1, 1500)
             rover.set_radio(2, 1500)
+            centred = time.monotonic()
             # Disarmed since connect: the arming and centred sticks hand over, no re-engaging.
-            assert wait_until(lambda: rover.overridden() == [1, 3] and rover.rc_in()[0] == 2000, SLACK_S)
+            assert wait_until(lambda: rover.overridden() == [1, 3], CENTRED_AFTER_ARMING_S + SLACK_S)
+            assert time.monotonic() - centred >= CENTRED_AFTER_ARMING_S - 0.05
             assert robot.get_observation()[TAKEOVER_COLUMN] == 0.0 and robot.interventions == 0
             rover.set_armed(False)  # the ground station disarms
             assert wait_until(lambda: released(rover), 0.2 + robot.config.safe_neutral_s + SLACK_S)
@@ -344,13 +347,47 @@ def test_nothing_is_overridden_while_disarmed_so_the_policy_cannot_arm_the_truck
             rover.set_radio(7, 1000)  # the engage switch down while disarmed...
             time.sleep(0.3)
             rover.set_armed(True)
-            time.sleep(0.5)
+            time.sleep(CENTRED_AFTER_ARMING_S + 0.3)
             assert released(rover) and robot.disengaged.startswith(safety.DISARMED)  # latched
             assert robot.get_observation()[TAKEOVER_COLUMN] == 1.0  # armed: the sticks drive
             rover.set_radio(7, 2000)  # ...and up once armed hands back
             assert wait_until(lambda: rover.overridden() == [1, 3], SLACK_S)
         assert faults == []
         robot.disconnect()
+
+
+def test_a_truck_armed_then_driven_by_hand_is_a_takeover_not_a_hand_over():
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2, armed=False) as rover:
+        robot = make_robot(rover, watchdog_s=1.0)
+        robot.connect()
+        with driving(robot):
+            time.sleep(0.3)
+            rover.set_armed(True)  # from a ground station; the driver then drives off by hand
+            rover.set_radio(3, 1700)
+            rover.set_radio(4, 1700)
+            assert wait_until(lambda: robot.interventions == 1, 0.2 + SLACK_S)
+            assert robot.get_observation()[TAKEOVER_COLUMN] == 1.0
+            rover.set_radio(3, 1500)
+            rover.set_radio(4, 1500)
+            time.sleep(CENTRED_AFTER_ARMING_S + 0.3)
+            assert (
+                released(rover) and robot.disengaged == f"{safety.TAKEOVER} #1"
+            )  # letting go hands nothing over
+        robot.disconnect()
+
+
+def test_at_zero_throttle_the_steering_stays_short_of_arduPilot_s_arming_gesture(rover, robot):
+    """ArduPilot's gesture timer runs while armed too: held past 4000 of ±4500 at zero throttle
+    it would re-arm a truck the moment a ground station disarmed it (or disarm it, full left)."""
+    drive_for(robot, 0.2, {"steering.pos": 1.0, "throttle.pos": 0.0})
+    assert wait_until(lambda: rover.rc_in()[0] == 1947, SLACK_S)  # 3992 of 4500; 1948 is 4002
+    assert robot.send_action({"steering.pos": 1.0, "throttle.pos": 0.0})["steering.pos"] == pytest.approx(
+        0.894
+    )
+    drive_for(robot, 0.2, {"steering.pos": -1.0, "throttle.pos": 0.0})
+    assert wait_until(lambda: rover.rc_in()[0] == 1053, SLACK_S)
+    drive_for(robot, 0.2, {"steering.pos": 1.0, "throttle.pos": 0.3})  # moving: full lock
+    assert wait_until(lambda: rover.rc_in()[0] == 2000, SLACK_S)
 
 
 def test_heartbeat_the_armed_state_and_the_mode_come_at_5_hz_at_least(rover):

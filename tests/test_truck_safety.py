@@ -49,6 +49,11 @@ def test_without_a_switch_only_a_timer_asked_for_hands_back():
     assert timer.update(1.5, None, switch_up=None, calm=False) is not None  # moved: start again
     assert timer.update(3.0, None, switch_up=None, calm=True) is not None
     assert timer.update(5.0, None, switch_up=None, calm=True) is None
+    # The next stop starts the timer again: calm sticks from before it do not count.
+    assert timer.update(5.1, None, switch_up=None, calm=True) is None
+    timer.update(5.2, safety.TAKEOVER, switch_up=None, calm=False)
+    assert timer.update(5.3, None, switch_up=None, calm=True) is not None
+    assert timer.update(7.3, None, switch_up=None, calm=True) is None
 
 
 def test_a_stop_before_the_radio_was_ever_heard_does_not_latch():

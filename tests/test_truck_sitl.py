@@ -305,6 +305,17 @@ def test_the_companion_cannot_arm_the_truck_through_its_steering_override_but_th
             assert rc(sitl, 1) == 1800 and robot.interventions == 0
 
 
+def test_a_policy_at_full_lock_at_a_standstill_does_not_disarm_the_truck():
+    """ArduPilot times its stick gesture while armed too: full left at zero throttle for 3 s
+    disarms. At zero throttle the companion's steering stays short of it (4000 of ±4500)."""
+    with truck() as sitl, connected(sitl, watchdog_s=1.0) as robot:
+        drive(robot, 3.0 + 0.8, {"steering.pos": -1.0, "throttle.pos": 0.0})
+        assert rc(sitl, 1) == 1053, rc(sitl, 1)
+        assert sitl.state().armed, sitl.statustexts()[-5:]
+        drive(robot, 0.5, {"steering.pos": -1.0, "throttle.pos": 0.3})  # moving: full lock
+        assert rc(sitl, 1) == 1000
+
+
 def test_speed_from_the_wheel_encoder_without_gps():
     wheels = {"WENC_TYPE": 10, "WENC_POS_Y": 0.1, "WENC2_TYPE": 10, "WENC2_RADIUS": 0.08, "WENC2_POS_Y": -0.1}
     # speed_source auto: the encoder

@@ -38,7 +38,8 @@ source and checked against its SITL (tests/test_truck_sitl.py):
   -4000 for 3 s disarms (ARMING_RUDDER 2) with no throttle input forward and the motors idle.
   Arming (sticks or command) is refused, with ArduPilot's "Arm: ..." text, during the radio
   failsafe and with the lateral input (RCMAP_YAW), the throttle or, by command, the steering off
-  neutral (ARMING_CHECK not 0; MAV_CMD_COMPONENT_ARM_DISARM's force code skips the checks).
+  neutral (ARMING_CHECK bit 0 or 6; MAV_CMD_COMPONENT_ARM_DISARM's force codes skip them), and
+  from the sticks in a mode that drives itself.
 - Modes via MAV_CMD_DO_SET_MODE / SET_MODE, arming via MAV_CMD_COMPONENT_ARM_DISARM, stream
   rates via MAV_CMD_SET_MESSAGE_INTERVAL, AUTOPILOT_VERSION via MAV_CMD_REQUEST_MESSAGE, all
   acknowledged with COMMAND_ACK; failsafes announced in STATUSTEXT as ArduPilot words them.
@@ -65,7 +66,7 @@ from lerobot_cil.truck.mavlink_link import (
     MSG_ID,
     import_mavutil,
 )
-from lerobot_cil.truck.pwm import IGNORE, RELEASE_HIGH, RELEASE_LOW
+from lerobot_cil.truck.pwm import IGNORE, RELEASE_HIGH, RELEASE_LOW, InputCalibration
 from lerobot_cil.truck.telemetry import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     MAV_PROTOCOL_CAPABILITY_MAVLINK2,
@@ -81,7 +82,8 @@ MAV_TYPE_GROUND_ROVER = 10
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
-MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED = 0, 2, 3
+MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 0, 2, 3, 4
+FORCE_ARM = (2989, 21196)  # GCS_MAVLINK's magic param2 values: arm without the checks
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING, MAV_SEVERITY_INFO = 2, 4, 6
@@ -91,7 +93,8 @@ RC_CHANNELS_FIELDS = 18
 FAILSAFE_THROTTLE, FAILSAFE_GCS = 1, 4  # Rover/defines.h failsafe_event bits
 # RC_OPTIONS bits (RC_Channels::Option)
 IGNORE_RECEIVER, IGNORE_OVERRIDES, IGNORE_FAILSAFE = 1 << 0, 1 << 1, 1 << 2
-ARMING_CHECK_THROTTLE = 1 << 5
+ARMING_CHECK_THROTTLE = 1 << 5  # an RC_OPTIONS bit
+ARMING_CHECK_ALL, ARMING_CHECK_RC = 1 << 0, 1 << 6  # ARMING_CHECK bits (AP_Arming::Check)
 RUDDER_ARM_AT = 4000  # |steering control_in| beyond this, of ±4500 (RC_Channels.cpp)...
 RUDDER_ARM_S = 3.0  # ...for this long arms (right) or disarms (left)
 STEERING_RANGE, THROTTLE_RANGE = 4500, 100  # Rover/radio.cpp: set_angle(SERVO_MAX), set_angle(100)
@@ -404,17 +407,9 @@ class FakeRover:
         self._rudder_arm_disarm_check(now)
 
     def _control_in(self, channel: int, high: int) -> int:
-        """RC_Channel::pwm_to_angle_dz_trim, truncated to an integer as control_in is."""
-        pwm, p = self._radio_in[channel - 1], self.params
-        low_us, trim, high_us = (int(p[f"RC{channel}_{k}"]) for k in ("MIN", "TRIM", "MAX"))
-        dz = int(p[f"RC{channel}_DZ"])
-        sign = -1 if p[f"RC{channel}_REVERSED"] else 1
-        pwm = max(low_us, min(high_us, pwm))
-        if pwm > trim + dz and high_us != trim + dz:
-            return int(sign * high * (pwm - trim - dz) / (high_us - trim - dz))
-        if pwm < trim - dz and low_us != trim - dz:
-            return int(sign * high * (pwm - trim + dz) / (trim - dz - low_us))
-        return 0
+        return InputCalibration.from_params(self.params, channel).control_in(
+            self._radio_in[channel - 1], high
+        )
 
     def _rudder_arm_disarm_check(self, now: float) -> None:
         """RC_Channels::rudder_arm_disarm_check, run on every new RC input."""
@@ -442,15 +437,17 @@ class FakeRover:
             self._set_armed(False)
 
     def _arm_refusal(self, rudder: bool) -> str | None:
-        """Why ArduPilot would refuse to arm now, or None: of its checks, those a truck with the
-        companion can fail (AP_Arming_Rover::arm_checks, AP_Arming::rc_arm_checks and
-        manual_transmitter_checks)."""
+        """Why ArduPilot would refuse to arm now, or None; of its checks, in its order, those a
+        truck with the companion can fail: the radio failsafe (manual_transmitter_checks), the
+        mode (AP_Arming_Rover::arm_checks), the sticks at neutral (rc_arm_checks)."""
+        checks = int(self.params["ARMING_CHECK"])
+        rc_checks = checks & (ARMING_CHECK_ALL | ARMING_CHECK_RC)
+        if rc_checks and self._fs_bits & FAILSAFE_THROTTLE:
+            return "Radio failsafe on"
         if rudder and self.mode in AUTOPILOT_MODES:
             return "Mode not rudder-armable"
-        if not int(self.params["ARMING_CHECK"]):
+        if not rc_checks:
             return None
-        if self._fs_bits & FAILSAFE_THROTTLE:
-            return "Radio failsafe on"
         roll, lateral = int(self.params["RCMAP_ROLL"]), int(self.params["RCMAP_YAW"])
         throttle = int(self.params["RCMAP_THROTTLE"])
         if not rudder and self._control_in(roll, STEERING_RANGE) != 0:  # a rudder arm skips it
@@ -672,8 +669,8 @@ class FakeRover:
         elif msg.command == MAV_CMD_COMPONENT_ARM_DISARM:
             if msg.param1 < 0.5:
                 self._set_armed(False)
-            elif not self.armed and not self._arm(rudder=False, force=int(msg.param2) == 21196):
-                result = MAV_RESULT_DENIED
+            elif not self.armed and not self._arm(rudder=False, force=int(msg.param2) in FORCE_ARM):
+                result = MAV_RESULT_FAILED
         elif msg.command == MAV_CMD_SET_MESSAGE_INTERVAL:
             names = {v: k for k, v in MSG_ID.items()}
             name = names.get(int(msg.param1))
@@ -806,7 +803,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gcs_sysid", type=int, help="MAV_GCS_SYSID (over --params)")
     add_bool_flag(parser, "--wheel_encoder", help="report WHEEL_DISTANCE (WENC_TYPE 1, 10 Hz)")
     add_bool_flag(parser, "--no_gps", help="no GPS: VFR_HUD groundspeed reads 0 (indoors)")
-    add_bool_flag(parser, "--disarmed", help="start disarmed")
+    add_bool_flag(
+        parser,
+        "--disarmed",
+        help="start disarmed (arming wants the sticks at neutral: not with --sticks=sine)",
+    )
     parser.add_argument(
         "--duration_s", type=float, default=0.0, help="stop after this long (0: run until ^C)"
     )

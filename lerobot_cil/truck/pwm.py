@@ -54,6 +54,47 @@ class ChannelCalibration:
         return -value if self.reversed else value
 
 
+@dataclass(frozen=True)
+class InputCalibration:
+    """ArduPilot's radio calibration of one RC input: RCn_MIN, _TRIM, _MAX, _DZ, _REVERSED."""
+
+    low: int
+    trim: int
+    high: int
+    dead_zone: int
+    reversed: bool = False
+
+    @classmethod
+    def from_params(cls, params: dict[str, float], channel: int) -> "InputCalibration":
+        p = f"RC{channel}_"
+        return cls(
+            int(params[p + "MIN"]),
+            int(params[p + "TRIM"]),
+            int(params[p + "MAX"]),
+            int(params[p + "DZ"]),
+            bool(params[p + "REVERSED"]),
+        )
+
+    def control_in(self, pwm: int, high_in: int) -> int:
+        """What ArduPilot makes of `pwm` on an input scaled to ±`high_in`
+        (RC_Channel::pwm_to_angle_dz_trim, truncated to an integer as control_in is)."""
+        pwm = max(self.low, min(self.high, pwm))
+        sign = -1 if self.reversed else 1
+        top, bottom = self.trim + self.dead_zone, self.trim - self.dead_zone
+        if pwm > top and self.high != top:
+            return int(sign * high_in * (pwm - top) / (self.high - top))
+        if pwm < bottom and self.low != bottom:
+            return int(sign * high_in * (pwm - bottom) / (bottom - self.low))
+        return 0
+
+    def pulses_within(self, high_in: int, limit: int) -> tuple[int, int]:
+        """The lowest and highest pulse that ArduPilot reads as at most `limit` either way."""
+        inside = [
+            p for p in range(PWM_MIN_VALID, PWM_MAX_VALID + 1) if abs(self.control_in(p, high_in)) <= limit
+        ]
+        return min(inside), max(inside)
+
+
 def is_valid_pulse(pwm: int | None) -> bool:
     """False for 0 / UINT16_MAX (channel not present) and pulses no receiver produces."""
     return pwm is not None and PWM_MIN_VALID <= pwm <= PWM_MAX_VALID

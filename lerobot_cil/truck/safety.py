@@ -241,7 +241,8 @@ class Engagement:
                 # The switch put down while the stop lasts (in HOLD, disarmed) counts if it is
                 # still down when the stop ends: the flip up after that hands back.
                 self._switch_was_down = not switch_up
-            self._up.update(False, now)
+            self._up.update(False, now)  # the hand-back (flip up, or calm sticks) starts after the stop
+            self._calm.update(False, now)
             self.reason = self.latched or stop
             return self.reason
         if self.latched is not None and not self._reengaged(now, switch_up, calm):

@@ -37,7 +37,7 @@ from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
 from lerobot_cil.truck.pause_sentinel import PauseSentinel, pause_sentinel
-from lerobot_cil.truck.pwm import is_valid_pulse, switch_position
+from lerobot_cil.truck.pwm import InputCalibration, is_valid_pulse, switch_position
 from lerobot_cil.truck.safety import CameraFault, LinkFault, OverridesIgnored, TruckFault
 from lerobot_cil.truck.telemetry import ROVER_MODE_NAMES, ROVER_MODES, VehicleState, mode_switch_position
 
@@ -57,6 +57,7 @@ PARAMS_READ = (
     "SYSID_MYGCS",  # before 4.7
     "RC_OVERRIDE_TIME",
     "RC_OPTIONS",
+    "ARMING_RUDDER",
     "FS_ACTION",
     "FS_THR_ENABLE",
     "FS_THR_VALUE",
@@ -76,6 +77,12 @@ RC_OPTIONS_IGNORE_RECEIVER_FAILSAFE = 2  # bit 2: frames flagged failsafe are us
 # ArduPilot's radio calibration of an RC input channel (RCn_*), read for the overridden ones.
 CALIBRATION_PARAMS = ("MIN", "TRIM", "MAX", "DZ", "REVERSED")
 RANGE_TOLERANCE_US = 20  # robot low/high vs RCn_MIN/MAX: beyond this the scaling differs visibly
+# ArduPilot's arming gesture (RC_Channels::rudder_arm_disarm_check): the steering input beyond
+# RUDDER_GESTURE of its ±STEERING_RANGE for 3 s, with the throttle input at zero (RC_OPTIONS bit
+# 5; without it, at any throttle), arms (right) or disarms (left).
+RUDDER_GESTURE, STEERING_RANGE, THROTTLE_RANGE = 4000, 4500, 100
+RC_OPTIONS_ARMING_CHECK_THROTTLE = 5
+CENTRED_AFTER_ARMING_S = 0.5  # the sticks centred this long after the truck was armed hand over
 MODE_CH_MAX = 15  # RC_Channels::flight_mode_channel: MODE_CH 16 (NUM_RC_CHANNELS) is no switch
 MODE_SWITCH_DEBOUNCE_S = 0.1  # a 3-position switch passes other positions on its way
 STALL_PERIODS = 10  # no I/O-thread wake-up for this many control periods (at least STALL_MIN_S)...
@@ -210,6 +217,20 @@ def mode_problem(cfg: TraxxasRobotConfig, params: dict[str, float], state: Vehic
     return None
 
 
+def steering_gesture_guard(
+    cfg: TraxxasRobotConfig, params: dict[str, float]
+) -> tuple[tuple[int, int], InputCalibration | None] | None:
+    """(lowest, highest steering pulse ArduPilot cannot take for its arming gesture), and the
+    throttle input's calibration: the guard holds while that reads zero (None: at any throttle,
+    RC_OPTIONS bit 5 being clear). None: ARMING_RUDDER 0, no gesture to guard against."""
+    if int(params.get("ARMING_RUDDER", 2)) == 0:
+        return None
+    ch = cfg.channels
+    limits = InputCalibration.from_params(params, ch.steering).pulses_within(STEERING_RANGE, RUDDER_GESTURE)
+    checks_throttle = int(params.get("RC_OPTIONS", 0)) >> RC_OPTIONS_ARMING_CHECK_THROTTLE & 1
+    return limits, InputCalibration.from_params(params, ch.throttle) if checks_throttle else None
+
+
 def calibration_params(cfg: TraxxasRobotConfig) -> list[str]:
     """The RCn_* radio calibration parameters of the two channels the robot overrides."""
     return [f"RC{c}_{k}" for c in cfg.channels.overridden() for k in CALIBRATION_PARAMS]
@@ -231,6 +252,7 @@ class TraxxasRobot(Robot):
         self._lock = Lock()
         self._link: MavlinkLink | None = None
         self._params: dict[str, float] = {}
+        self._gesture_guard: tuple[tuple[int, int], InputCalibration | None] | None = None
         self._pause_sentinel: PauseSentinel | None = None
         self._excused_at = -math.inf  # when a pause of the process last excused a silent I/O thread
         self._reset_safety()
@@ -253,7 +275,9 @@ class TraxxasRobot(Robot):
         self._switch_away = safety.Held(MODE_SWITCH_DEBOUNCE_S)
         self._rc_seen = False
         self._armed_seen = False
-        self._disarm_stop = False  # the companion is off because the truck is (or was just) disarmed
+        self._arming = False  # disarmed, or armed and waiting for the sticks (`_arming_stop`)
+        self._centred = safety.Held(CENTRED_AFTER_ARMING_S)
+        self._disarm_frame = False  # this tick's stop is the disarm stop: nobody drives
 
     # ---------------------------------------------------------------- features
     @cached_property
@@ -336,6 +360,7 @@ class TraxxasRobot(Robot):
                 link.telemetry_rate_hz = cfg.telemetry_rate_hz
                 link.request_telemetry()
             self._params = self._check_autopilot(link)
+            self._gesture_guard = steering_gesture_guard(cfg, self._params)
             if cfg.arm_on_connect:
                 link.set_armed(True)
             for name, cam in self.cameras.items():
@@ -585,6 +610,7 @@ class TraxxasRobot(Robot):
     def _driver_stop(self, state: VehicleState, now: float) -> tuple[str | None, bool, bool, bool | None]:
         """(driver-level stop or None, whether it latches, sticks calm, engage switch up)."""
         cfg, ch = self.config, self.config.channels
+        self._disarm_frame = False
         radio = self._radio_fault(state, now)
         if radio is not None:
             return radio, self._rc_seen, False, None
@@ -596,17 +622,21 @@ class TraxxasRobot(Robot):
             cfg.stick_throttle_pwm.from_pwm(rc[ch.stick_throttle - 1]),
         )
         calm = max(abs(sticks[0]), abs(sticks[1])) <= cfg.takeover_threshold
-        if not state.armed or (self._disarm_stop and not self._armed_seen and not calm):
+        if not state.armed:
             # No override while disarmed: ArduPilot's steering input is its arming channel
             # (ARMING_RUDDER, 2 on Rover), and past 0.89 of full lock at zero throttle for 3 s it
-            # arms. Released, that channel is the driver's stick again, which may arm. Latches
-            # once the truck was seen armed (a disarm is a stop); disarmed since connect, it
-            # ends with the arming, once the sticks are centred (the gesture is no takeover).
-            self._disarm_stop = True
-            self._takeover.update(None, now)  # what the sticks did before does not carry over
-            why = "the autopilot is disarmed" if not state.armed else "armed; waiting for centred sticks"
-            return f"{safety.DISARMED}: {why}", self._armed_seen, False, switch_up
-        self._disarm_stop = False
+            # arms. Released, that channel is the driver's stick again, which may arm.
+            self._arming = True
+        if self._arming:
+            stop = self._arming_stop(state, sticks, calm, now)
+            if stop is not None:
+                self._disarm_frame = True
+                self._takeover.update(None, now)  # what the sticks did before does not carry over
+                return stop, self._armed_seen, False, switch_up
+            took_over = not self._armed_seen and self._detect_takeover() and not calm
+            self._armed_seen = True
+            if took_over:  # armed, then driven by hand: a takeover before the policy ever drove
+                return safety.TAKEOVER, True, False, switch_up
         self._armed_seen = True
         if not self._drives_in(state.mode_name):
             return f"{safety.NOT_DRIVING_MODE}: the autopilot is in {state.mode_name}", True, False, switch_up
@@ -617,6 +647,22 @@ class TraxxasRobot(Robot):
             return f"{safety.NOT_DRIVING_MODE}: the mode switch selects {switch}", True, False, switch_up
         moved = self._takeover.update(sticks, now) if self._detect_takeover() else False
         return (safety.TAKEOVER if moved else None), True, calm, switch_up
+
+    def _arming_stop(
+        self, state: VehicleState, sticks: tuple[float, float], calm: bool, now: float
+    ) -> str | None:
+        """The disarm stop while it lasts: disarmed, and then, once armed, until the sticks
+        are centred for CENTRED_AFTER_ARMING_S (the gesture holds full right; it is no takeover)
+        or the throttle moves (the driver drives: no gesture needs throttle). The stop latches
+        once the truck was seen armed: a disarm is a stop; disarmed since connect, arming ends it."""
+        if not state.armed:
+            self._centred.update(False, now)
+            return f"{safety.DISARMED}: the autopilot is disarmed"
+        throttle_moved = abs(sticks[1]) > self.config.takeover_threshold
+        if self._centred.update(calm, now) or throttle_moved:
+            self._arming = False
+            return None
+        return f"{safety.DISARMED}: armed; waiting for centred sticks"
 
     def _radio_fault(self, state: VehicleState, now: float) -> str | None:
         """Why the transmitter cannot be trusted now, or None. ArduPilot cannot tell while the
@@ -783,7 +829,7 @@ class TraxxasRobot(Robot):
             obs[NOISE_COLUMN] = 0.0 if hands_off else float(self._noise_value)  # noise the truck gets
             # A disarmed truck is driven by nobody: no intervention, and its sticks (the arming
             # gesture) no correction to learn from.
-            obs[TAKEOVER_COLUMN] = 1.0 if hands_off and not self._disarm_stop else 0.0
+            obs[TAKEOVER_COLUMN] = 1.0 if hands_off and not self._disarm_frame else 0.0
             obs[HEADING_COLUMN] = self._heading(state, now)
         if self.config.record_sticks:
             obs.update(zip(STICK_COLUMNS, self._sticks(state, now), strict=True))
@@ -917,6 +963,17 @@ class TraxxasRobot(Robot):
         self._noise_stepped_at = now
 
     # ---------------------------------------------------------------- action
+    def _guard_gesture(self, steering: int, throttle: int) -> int:
+        """The steering pulse, kept short of ArduPilot's arming gesture while the throttle reads
+        zero: ArduPilot's gesture timer also runs while armed, so a policy holding full lock at a
+        standstill could re-arm a truck the moment a ground station disarmed it, or disarm it."""
+        if self._gesture_guard is None:
+            return steering
+        (lowest, highest), throttle_input = self._gesture_guard
+        if throttle_input is not None and throttle_input.control_in(throttle, THROTTLE_RANGE) != 0:
+            return steering
+        return max(lowest, min(highest, steering))
+
     def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
         link = self._link
         if link is None:
@@ -949,6 +1006,10 @@ class TraxxasRobot(Robot):
             ch.steering: self.config.steering_pwm.to_pwm(sent_steering),
             ch.throttle: self.config.throttle_pwm.to_pwm(sent_throttle),
         }
+        guarded = self._guard_gesture(pulses[ch.steering], pulses[ch.throttle])
+        if guarded != pulses[ch.steering]:
+            pulses[ch.steering] = guarded
+            sent_steering = self.config.steering_pwm.from_pwm(guarded)
         with self._locked(link):
             self._supervisor.drive(pulses, now)
         link.wake()
