@@ -12,9 +12,11 @@ from lerobot_cil.truck.pwm import (
     RELEASE_HIGH,
     RELEASE_LOW,
     ChannelCalibration,
+    InputCalibration,
     override_values,
     switch_position,
 )
+from lerobot_cil.truck.traxxas import GestureGuard
 
 
 def test_default_calibration_maps_the_unit_range_onto_1000_2000_us():
@@ -132,3 +134,27 @@ def test_config_from_the_command_line():
     assert cfg.steering_pwm == ChannelCalibration(low=1100, reversed=True)
     assert cfg.channels.follow_switch is None and cfg.command_positions == [1, 0, 3]
     assert cfg.noise.fraction == 0.2 and cfg.mode is None and cfg.takeover_detection == "always"
+
+
+def test_input_calibration_reads_a_pulse_as_arduPilot_does():
+    # RC_Channel::pwm_to_angle_dz_trim, truncated: 1000/1500/2000 µs, 30 µs dead zone.
+    rc1 = InputCalibration(low=1000, trim=1500, high=2000, dead_zone=30)
+    assert [rc1.control_in(p, 4500) for p in (1530, 1531, 1947, 1948, 2100)] == [0, 9, 3992, 4002, 4500]
+    assert [rc1.control_in(p, 4500) for p in (1470, 1469, 1053, 1052, 900)] == [0, -9, -3992, -4002, -4500]
+    assert rc1.pulses_within(4500, 4000) == (1053, 1947)
+    flipped = InputCalibration(low=1000, trim=1500, high=2000, dead_zone=30, reversed=True)
+    assert flipped.control_in(1948, 4500) == -4002 and flipped.pulses_within(4500, 4000) == (1053, 1947)
+    no_dead_zone = InputCalibration(low=1100, trim=1500, high=1900, dead_zone=0)
+    assert no_dead_zone.control_in(1501, 100) == 0 and no_dead_zone.control_in(1504, 100) == 1
+    assert no_dead_zone.pulses_within(4500, 4000) == (1145, 1855)
+
+
+def test_the_gesture_guard_keeps_the_steering_short_where_arduPilot_could_count_it():
+    rc = InputCalibration(low=1000, trim=1500, high=2000, dead_zone=30)
+    guard = GestureGuard(lowest=1053, highest=1947, throttle=rc, arming_checks_throttle=True)
+    assert guard.steering(2000, 1500) == 1947 and guard.steering(1000, 1500) == 1053  # zero throttle
+    assert guard.steering(2000, 1534) == 1947  # 0.85 of a percent truncates to zero throttle
+    assert guard.steering(2000, 1535) == 2000 and guard.steering(1000, 1535) == 1000  # moving forward
+    assert guard.steering(2000, 1400) == 2000 and guard.steering(1000, 1400) == 1053  # reverse
+    always = GestureGuard(lowest=1053, highest=1947, throttle=rc, arming_checks_throttle=False)
+    assert always.steering(2000, 1800) == 1947  # RC_OPTIONS bit 5 clear: arming at any throttle

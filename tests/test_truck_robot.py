@@ -356,7 +356,7 @@ def test_nothing_is_overridden_while_disarmed_so_the_policy_cannot_arm_the_truck
         robot.disconnect()
 
 
-def test_a_truck_armed_then_driven_by_hand_is_a_takeover_not_a_hand_over():
+def test_a_truck_armed_then_driven_by_hand_is_the_driver_s_until_handed_back():
     with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2, armed=False) as rover:
         robot = make_robot(rover, watchdog_s=1.0)
         robot.connect()
@@ -365,14 +365,18 @@ def test_a_truck_armed_then_driven_by_hand_is_a_takeover_not_a_hand_over():
             rover.set_armed(True)  # from a ground station; the driver then drives off by hand
             rover.set_radio(3, 1700)
             rover.set_radio(4, 1700)
-            assert wait_until(lambda: robot.interventions == 1, 0.2 + SLACK_S)
-            assert robot.get_observation()[TAKEOVER_COLUMN] == 1.0
+            assert wait_until(lambda: (robot.disengaged or "").startswith(safety.HAND_DRIVEN), 0.2 + SLACK_S)
+            assert robot.get_observation()[TAKEOVER_COLUMN] == 1.0  # a person drives
+            assert robot.interventions == 0  # the policy had not driven: no takeover from it
             rover.set_radio(3, 1500)
             rover.set_radio(4, 1500)
             time.sleep(CENTRED_AFTER_ARMING_S + 0.3)
-            assert (
-                released(rover) and robot.disengaged == f"{safety.TAKEOVER} #1"
-            )  # letting go hands nothing over
+            # Letting go hands nothing over; the engage switch down and up does.
+            assert released(rover) and robot.disengaged.startswith(safety.HAND_DRIVEN)
+            rover.set_radio(7, 1000)
+            time.sleep(0.3)
+            rover.set_radio(7, 2000)
+            assert wait_until(lambda: rover.overridden() == [1, 3], SLACK_S)
         robot.disconnect()
 
 
@@ -388,6 +392,11 @@ def test_at_zero_throttle_the_steering_stays_short_of_arduPilot_s_arming_gesture
     assert wait_until(lambda: rover.rc_in()[0] == 1053, SLACK_S)
     drive_for(robot, 0.2, {"steering.pos": 1.0, "throttle.pos": 0.3})  # moving: full lock
     assert wait_until(lambda: rover.rc_in()[0] == 2000, SLACK_S)
+    # Reverse: arming wants zero throttle (RC_OPTIONS bit 5), a disarm only no forward throttle.
+    drive_for(robot, 0.2, {"steering.pos": 1.0, "throttle.pos": -0.3})
+    assert wait_until(lambda: rover.rc_in()[0] == 2000, SLACK_S)
+    drive_for(robot, 0.2, {"steering.pos": -1.0, "throttle.pos": -0.3})
+    assert wait_until(lambda: rover.rc_in()[0] == 1053, SLACK_S)
 
 
 def test_heartbeat_the_armed_state_and_the_mode_come_at_5_hz_at_least(rover):
@@ -735,6 +744,7 @@ def test_the_mode_switch_at_hold_stops_the_companion_even_while_the_mode_stays_m
             r"MODE_CH is 16: the autopilot has no mode switch \(ArduPilot ignores 16 and above\)",
         ),
         ({"FS_THR_ENABLE": 0}, r"FS_THR_ENABLE is 0: ArduPilot's radio failsafe is off.*FS_THR_ENABLE 1"),
+        ({"RCMAP_ROLL": 2}, r"RCMAP_ROLL is 2, not 1\. Set RCMAP_ROLL 1 on the autopilot"),
         ({"FS_ACTION": 0}, r"FS_ACTION is 0: a failsafe stops nothing.*FS_ACTION 2"),
     ],
 )

@@ -12,7 +12,8 @@ Three kinds of stop:
 - faults (camera, autopilot or link lost, overrides ignored, I/O thread failed or stalled) latch until
   disconnect, and the robot raises an error that says why on the next call;
 - driver-level stops (takeover, transmitter lost, the mode switch leaving the driving mode, the
-  autopilot disarmed) latch until the driver re-engages on purpose (`Engagement`);
+  autopilot disarmed, driven by hand after arming) latch until the driver re-engages on purpose
+  (`Engagement`);
 - action stops (no new action: watchdog; a NaN action) end with the next good action.
 """
 
@@ -36,6 +37,7 @@ RC_LOST = "RC telemetry lost"
 RECEIVER_FAILSAFE = "receiver failsafe"
 NOT_DRIVING_MODE = "autopilot not in the driving mode"
 DISARMED = "autopilot disarmed"
+HAND_DRIVEN = "the driver drives"  # armed and driven off by hand before the companion drove
 ENGAGE_SWITCH_OFF = "engage switch off"
 DISCONNECT = "disconnect"
 

@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import cached_property
 from threading import Lock
 from typing import Any
@@ -58,6 +59,8 @@ PARAMS_READ = (
     "RC_OVERRIDE_TIME",
     "RC_OPTIONS",
     "ARMING_RUDDER",
+    "RCMAP_ROLL",  # the steering input (and arming channel) ArduPilot drives from
+    "RCMAP_THROTTLE",
     "FS_ACTION",
     "FS_THR_ENABLE",
     "FS_THR_VALUE",
@@ -78,8 +81,9 @@ RC_OPTIONS_IGNORE_RECEIVER_FAILSAFE = 2  # bit 2: frames flagged failsafe are us
 CALIBRATION_PARAMS = ("MIN", "TRIM", "MAX", "DZ", "REVERSED")
 RANGE_TOLERANCE_US = 20  # robot low/high vs RCn_MIN/MAX: beyond this the scaling differs visibly
 # ArduPilot's arming gesture (RC_Channels::rudder_arm_disarm_check): the steering input beyond
-# RUDDER_GESTURE of its ±STEERING_RANGE for 3 s, with the throttle input at zero (RC_OPTIONS bit
-# 5; without it, at any throttle), arms (right) or disarms (left).
+# RUDDER_GESTURE of its ±STEERING_RANGE for 3 s arms (right; with the throttle input at zero
+# when RC_OPTIONS bit 5 is set, at any throttle without it) or disarms (left; with no forward
+# throttle input, AP_Arming::disarm, and the motors idle).
 RUDDER_GESTURE, STEERING_RANGE, THROTTLE_RANGE = 4000, 4500, 100
 RC_OPTIONS_ARMING_CHECK_THROTTLE = 5
 CENTRED_AFTER_ARMING_S = 0.5  # the sticks centred this long after the truck was armed hand over
@@ -217,18 +221,37 @@ def mode_problem(cfg: TraxxasRobotConfig, params: dict[str, float], state: Vehic
     return None
 
 
-def steering_gesture_guard(
-    cfg: TraxxasRobotConfig, params: dict[str, float]
-) -> tuple[tuple[int, int], InputCalibration | None] | None:
-    """(lowest, highest steering pulse ArduPilot cannot take for its arming gesture), and the
-    throttle input's calibration: the guard holds while that reads zero (None: at any throttle,
-    RC_OPTIONS bit 5 being clear). None: ARMING_RUDDER 0, no gesture to guard against."""
+@dataclass(frozen=True)
+class GestureGuard:
+    """The steering pulses ArduPilot cannot take for its arming gesture, and when they apply."""
+
+    lowest: int  # the lowest pulse within ±RUDDER_GESTURE (left)...
+    highest: int  # ...and the highest (right)
+    throttle: InputCalibration
+    arming_checks_throttle: bool  # RC_OPTIONS bit 5
+
+    def steering(self, steering: int, throttle: int) -> int:
+        """The steering pulse to send with `throttle`: short of the gesture wherever ArduPilot
+        could take it for one (right: at zero throttle, or any with bit 5 clear; left: with no
+        forward throttle)."""
+        thr = self.throttle.control_in(throttle, THROTTLE_RANGE)
+        if thr == 0 or not self.arming_checks_throttle:
+            steering = min(self.highest, steering)
+        if thr <= 0:
+            steering = max(self.lowest, steering)
+        return steering
+
+
+def steering_gesture_guard(cfg: TraxxasRobotConfig, params: dict[str, float]) -> GestureGuard | None:
+    """None: ARMING_RUDDER 0, no gesture to guard against."""
     if int(params.get("ARMING_RUDDER", 2)) == 0:
         return None
     ch = cfg.channels
-    limits = InputCalibration.from_params(params, ch.steering).pulses_within(STEERING_RANGE, RUDDER_GESTURE)
-    checks_throttle = int(params.get("RC_OPTIONS", 0)) >> RC_OPTIONS_ARMING_CHECK_THROTTLE & 1
-    return limits, InputCalibration.from_params(params, ch.throttle) if checks_throttle else None
+    lowest, highest = InputCalibration.from_params(params, ch.steering).pulses_within(
+        STEERING_RANGE, RUDDER_GESTURE
+    )
+    checks_throttle = bool(int(params.get("RC_OPTIONS", 0)) >> RC_OPTIONS_ARMING_CHECK_THROTTLE & 1)
+    return GestureGuard(lowest, highest, InputCalibration.from_params(params, ch.throttle), checks_throttle)
 
 
 def calibration_params(cfg: TraxxasRobotConfig) -> list[str]:
@@ -252,7 +275,7 @@ class TraxxasRobot(Robot):
         self._lock = Lock()
         self._link: MavlinkLink | None = None
         self._params: dict[str, float] = {}
-        self._gesture_guard: tuple[tuple[int, int], InputCalibration | None] | None = None
+        self._gesture_guard: GestureGuard | None = None
         self._pause_sentinel: PauseSentinel | None = None
         self._excused_at = -math.inf  # when a pause of the process last excused a silent I/O thread
         self._reset_safety()
@@ -277,6 +300,7 @@ class TraxxasRobot(Robot):
         self._armed_seen = False
         self._arming = False  # disarmed, or armed and waiting for the sticks (`_arming_stop`)
         self._centred = safety.Held(CENTRED_AFTER_ARMING_S)
+        self._throttle_held = safety.Held(cfg.takeover_hold_s)
         self._disarm_frame = False  # this tick's stop is the disarm stop: nobody drives
 
     # ---------------------------------------------------------------- features
@@ -401,6 +425,7 @@ class TraxxasRobot(Robot):
         params = link.read_params(names, timeout_s=min(3.0, cfg.connect_timeout_s))
         self._check_gcs_sysid(params)
         self._check_override_settings(params)
+        self._check_channel_map(params)
         problems = calibration_mismatches(cfg, params)
         if problems:
             raise TruckSetupError(
@@ -475,6 +500,20 @@ class TraxxasRobot(Robot):
                 "FS_GCS_ENABLE is 0: if this computer dies while the driver is not holding the sticks, "
                 "the truck coasts on the transmitter's sticks instead of stopping in HOLD; "
                 "hardware/ardupilot/rover.param sets 1"
+            )
+
+    def _check_channel_map(self, params: dict[str, float]) -> None:
+        """The channels overridden must be the ones ArduPilot steers and drives from."""
+        ch = self.config.channels
+        wanted = {"RCMAP_ROLL": ch.steering, "RCMAP_THROTTLE": ch.throttle}
+        wrong = {n: int(params[n]) for n, c in wanted.items() if n in params and int(params[n]) != c}
+        if wrong:
+            raise TruckSetupError(
+                "ArduPilot steers and drives from other channels than the robot overrides: "
+                + ", ".join(f"{n} is {v}, not {wanted[n]}" for n, v in wrong.items())
+                + ". Set "
+                + ", ".join(f"{n} {wanted[n]}" for n in wrong)
+                + " on the autopilot, or --robot.channels.steering/throttle to match"
             )
 
     def _check_mode_switch(self, link: MavlinkLink, params: dict[str, float]) -> None:
@@ -609,11 +648,18 @@ class TraxxasRobot(Robot):
 
     def _driver_stop(self, state: VehicleState, now: float) -> tuple[str | None, bool, bool, bool | None]:
         """(driver-level stop or None, whether it latches, sticks calm, engage switch up)."""
+        stop, disarm_frame = self._driver_stop_now(state, now)
+        self._disarm_frame = disarm_frame  # one store: get_observation reads it without the lock
+        return stop
+
+    def _driver_stop_now(
+        self, state: VehicleState, now: float
+    ) -> tuple[tuple[str | None, bool, bool, bool | None], bool]:
+        """`_driver_stop`'s answer, and whether the stop is the disarm stop (nobody drives)."""
         cfg, ch = self.config, self.config.channels
-        self._disarm_frame = False
         radio = self._radio_fault(state, now)
         if radio is not None:
-            return radio, self._rc_seen, False, None
+            return (radio, self._rc_seen, False, None), False
         self._rc_seen = True
         rc = state.rc_channels
         switch_up = None if ch.engage_switch is None else rc[ch.engage_switch - 1] >= ENGAGE_SWITCH_UP_US
@@ -630,35 +676,43 @@ class TraxxasRobot(Robot):
         if self._arming:
             stop = self._arming_stop(state, sticks, calm, now)
             if stop is not None:
-                self._disarm_frame = True
                 self._takeover.update(None, now)  # what the sticks did before does not carry over
-                return stop, self._armed_seen, False, switch_up
-            took_over = not self._armed_seen and self._detect_takeover() and not calm
+                return (stop, self._armed_seen, False, switch_up), True
+            by_hand = not self._armed_seen and self._detect_takeover() and not calm
             self._armed_seen = True
-            if took_over:  # armed, then driven by hand: a takeover before the policy ever drove
-                return safety.TAKEOVER, True, False, switch_up
+            if by_hand:  # armed, then driven off by hand before the companion ever drove
+                return (
+                    f"{safety.HAND_DRIVEN}: the throttle moved after arming",
+                    True,
+                    False,
+                    switch_up,
+                ), False
         self._armed_seen = True
         if not self._drives_in(state.mode_name):
-            return f"{safety.NOT_DRIVING_MODE}: the autopilot is in {state.mode_name}", True, False, switch_up
+            stop = f"{safety.NOT_DRIVING_MODE}: the autopilot is in {state.mode_name}"
+            return (stop, True, False, switch_up), False
         # The switch moved to HOLD is ArduPilot's to act on; the switch sitting away from the
         # driving mode while the mode is still MANUAL (set over MAVLink) is ours: it can't stop.
         switch = mode_switch_selects(self._params, state)
         if self._switch_away.update(not self._drives_in(switch), now):
-            return f"{safety.NOT_DRIVING_MODE}: the mode switch selects {switch}", True, False, switch_up
+            stop = f"{safety.NOT_DRIVING_MODE}: the mode switch selects {switch}"
+            return (stop, True, False, switch_up), False
         moved = self._takeover.update(sticks, now) if self._detect_takeover() else False
-        return (safety.TAKEOVER if moved else None), True, calm, switch_up
+        return ((safety.TAKEOVER if moved else None), True, calm, switch_up), False
 
     def _arming_stop(
         self, state: VehicleState, sticks: tuple[float, float], calm: bool, now: float
     ) -> str | None:
         """The disarm stop while it lasts: disarmed, and then, once armed, until the sticks
         are centred for CENTRED_AFTER_ARMING_S (the gesture holds full right; it is no takeover)
-        or the throttle moves (the driver drives: no gesture needs throttle). The stop latches
-        once the truck was seen armed: a disarm is a stop; disarmed since connect, arming ends it."""
+        or the throttle stick is held off centre for takeover_hold_s (no gesture needs throttle:
+        the driver drives). The stop latches once the truck was seen armed: a disarm is a stop;
+        disarmed since connect, arming ends it."""
         if not state.armed:
             self._centred.update(False, now)
+            self._throttle_held.update(False, now)
             return f"{safety.DISARMED}: the autopilot is disarmed"
-        throttle_moved = abs(sticks[1]) > self.config.takeover_threshold
+        throttle_moved = self._throttle_held.update(abs(sticks[1]) > self.config.takeover_threshold, now)
         if self._centred.update(calm, now) or throttle_moved:
             self._arming = False
             return None
@@ -964,15 +1018,10 @@ class TraxxasRobot(Robot):
 
     # ---------------------------------------------------------------- action
     def _guard_gesture(self, steering: int, throttle: int) -> int:
-        """The steering pulse, kept short of ArduPilot's arming gesture while the throttle reads
-        zero: ArduPilot's gesture timer also runs while armed, so a policy holding full lock at a
+        """The steering pulse, kept short of ArduPilot's arming gesture where it could count:
+        ArduPilot times the gesture while armed too, so a policy holding full lock at a
         standstill could re-arm a truck the moment a ground station disarmed it, or disarm it."""
-        if self._gesture_guard is None:
-            return steering
-        (lowest, highest), throttle_input = self._gesture_guard
-        if throttle_input is not None and throttle_input.control_in(throttle, THROTTLE_RANGE) != 0:
-            return steering
-        return max(lowest, min(highest, steering))
+        return steering if self._gesture_guard is None else self._gesture_guard.steering(steering, throttle)
 
     def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
         link = self._link
