@@ -127,6 +127,9 @@ def test_rollout_inference_path_runs_onnxruntime(exported, dataset):
 
 @pytest.mark.parametrize("conditioning", ["command", "goal", "none"])
 def test_command_input_exports_with_each_conditioning(dataset, tmp_path, conditioning):
+    # Seeded: the weights of a tiny untrained network decide how far the actions spread, and in
+    # a parallel run the unseeded generator's state depends on what ran before (std 0.0009 seen).
+    torch.manual_seed(0)
     goal = ("goal.x", "goal.y") if conditioning == "goal" else ()
     policy, _, _ = build(CommandInputCILConfig, dataset, conditioning="command", **TINY)
     if conditioning != "command":  # the goal columns as further state columns, as the recipes record
@@ -154,7 +157,9 @@ def test_command_input_exports_with_each_conditioning(dataset, tmp_path, conditi
     assert policy._onnx_runner is not None
     torch_actions = policy.infer(batch)
     assert torch.allclose(onnx_actions, torch_actions, atol=1e-4)
-    assert onnx_actions.std(dim=0).max() > 1e-3  # the inputs reach the action
+    spread = onnx_actions.std(dim=0).max()
+    print(f"action spread over 6 inputs ({conditioning}): {spread:.4f}")
+    assert spread > 1e-3  # the inputs reach the action
 
 
 def test_post_processing_is_inside_the_graph(dataset):
