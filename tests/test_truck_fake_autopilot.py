@@ -11,6 +11,7 @@ import pytest
 from lerobot_cil.truck import fake_autopilot
 from lerobot_cil.truck.fake_autopilot import FakeRover, read_param_file
 from lerobot_cil.truck.mavlink_link import import_mavutil
+from lerobot_cil.truck.pwm import RUDDER_GESTURE_S
 from lerobot_cil.truck.testing import ROVER_PARAM_FILE, wait_until
 
 mavutil = import_mavutil()
@@ -225,7 +226,7 @@ def test_a_steering_override_arms_a_disarmed_rover_too():
     with FakeRover(radio={1: 1500, 3: 1500, 8: 1800}, armed=False, mode="MANUAL", heartbeat_s=0.2) as rover:
         c = Client(rover.port)
         try:
-            end = time.monotonic() + fake_autopilot.RUDDER_ARM_S + 0.5
+            end = time.monotonic() + RUDDER_GESTURE_S + 0.5
             while time.monotonic() < end and not rover.armed:
                 c.override([2000, 65535, 1500, *IGNORE_8[3:], *ZERO_10])
                 time.sleep(0.02)

@@ -20,9 +20,10 @@ from lerobot_cil.noise import TriangularNoiseConfig
 from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasChannels, TraxxasRobotConfig
 from lerobot_cil.truck.config_traxxas_rc import TraxxasRCConfig
-from lerobot_cil.truck.fake_autopilot import RUDDER_ARM_S, FakeRover, read_param_file
+from lerobot_cil.truck.fake_autopilot import FakeRover, read_param_file
 from lerobot_cil.truck.frame_server import FrameServer, pattern_source
 from lerobot_cil.truck.mavlink_link import MavlinkURLError
+from lerobot_cil.truck.pwm import RUDDER_GESTURE_S
 from lerobot_cil.truck.telemetry import ROVER_MODES
 from lerobot_cil.truck.testing import ROVER_PARAM_FILE, drive_until, wait_until, zmq_cameras
 from lerobot_cil.truck.traxxas import (
@@ -322,14 +323,14 @@ def test_nothing_is_overridden_while_disarmed_so_the_policy_cannot_arm_the_truck
         robot = make_robot(rover, watchdog_s=1.0, takeover_hold_s=0.05)
         robot.connect()
         with driving(robot, hard_right) as faults:
-            time.sleep(RUDDER_ARM_S + 0.5)
+            time.sleep(RUDDER_GESTURE_S + 0.5)
             assert not rover.armed and rover.received == []
             assert robot.disengaged == f"{safety.DISARMED}: the autopilot is disarmed"
             # Nobody drives a disarmed truck: no intervention in the recording.
             assert robot.get_observation()[TAKEOVER_COLUMN] == 0.0
             rover.set_radio(1, 2000)  # the driver arms with the steering stick, which the
             rover.set_radio(2, 2000)  # transmitter mixes onto the copy too
-            assert wait_until(lambda: rover.armed, RUDDER_ARM_S + SLACK_S)
+            assert wait_until(lambda: rover.armed, RUDDER_GESTURE_S + SLACK_S)
             time.sleep(0.5)  # the gesture still held: no takeover, the companion waits
             assert released(rover) and robot.interventions == 0
             assert robot.disengaged == f"{safety.DISARMED}: armed; waiting for centred sticks"

@@ -66,7 +66,16 @@ from lerobot_cil.truck.mavlink_link import (
     MSG_ID,
     import_mavutil,
 )
-from lerobot_cil.truck.pwm import IGNORE, RELEASE_HIGH, RELEASE_LOW, InputCalibration
+from lerobot_cil.truck.pwm import (
+    IGNORE,
+    RELEASE_HIGH,
+    RELEASE_LOW,
+    RUDDER_GESTURE,
+    RUDDER_GESTURE_S,
+    STEERING_RANGE,
+    THROTTLE_RANGE,
+    InputCalibration,
+)
 from lerobot_cil.truck.telemetry import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     MAV_PROTOCOL_CAPABILITY_MAVLINK2,
@@ -95,9 +104,6 @@ FAILSAFE_THROTTLE, FAILSAFE_GCS = 1, 4  # Rover/defines.h failsafe_event bits
 IGNORE_RECEIVER, IGNORE_OVERRIDES, IGNORE_FAILSAFE = 1 << 0, 1 << 1, 1 << 2
 ARMING_CHECK_THROTTLE = 1 << 5  # an RC_OPTIONS bit
 ARMING_CHECK_ALL, ARMING_CHECK_RC = 1 << 0, 1 << 6  # ARMING_CHECK bits (AP_Arming::Check)
-RUDDER_ARM_AT = 4000  # |steering control_in| beyond this, of ±4500 (RC_Channels.cpp)...
-RUDDER_ARM_S = 3.0  # ...for this long arms (right) or disarms (left)
-STEERING_RANGE, THROTTLE_RANGE = 4500, 100  # Rover/radio.cpp: set_angle(SERVO_MAX), set_angle(100)
 # Rover's modes that drive themselves (Mode::is_autopilot_mode): no arming from the sticks there.
 # LOITER 5, FOLLOW 6, DOCK 8, CIRCLE 9, AUTO 10, RTL 11, SMART_RTL 12, GUIDED 15.
 AUTOPILOT_MODES = {5, 6, 8, 9, 10, 11, 12, 15}
@@ -419,13 +425,13 @@ class FakeRover:
         steering = self._control_in(int(self.params["RCMAP_ROLL"]), STEERING_RANGE)
         throttle = self._control_in(int(self.params["RCMAP_THROTTLE"]), THROTTLE_RANGE)
         checks_throttle = int(self.params.get("RC_OPTIONS", 0)) & ARMING_CHECK_THROTTLE
-        if abs(steering) <= RUDDER_ARM_AT or (checks_throttle and steering > 0 and throttle != 0):
+        if abs(steering) <= RUDDER_GESTURE or (checks_throttle and steering > 0 and throttle != 0):
             self._rudder_since = None
             return
         if self._rudder_since is None:
             self._rudder_since = now
             return
-        if now - self._rudder_since < RUDDER_ARM_S:
+        if now - self._rudder_since < RUDDER_GESTURE_S:
             return
         self._rudder_since = None
         # Disarming: AP_Arming::disarm, not with throttle up; AP_Arming_Rover::disarm, not while

@@ -54,6 +54,13 @@ class ChannelCalibration:
         return -value if self.reversed else value
 
 
+# ArduPilot Rover's scale of its steering and throttle inputs (Rover/radio.cpp: set_angle(SERVO_MAX),
+# set_angle(100)), and its arming gesture (RC_Channels::rudder_arm_disarm_check): the steering
+# input beyond RUDDER_GESTURE, held RUDDER_GESTURE_S, arms (right) or disarms (left).
+STEERING_RANGE, THROTTLE_RANGE = 4500, 100
+RUDDER_GESTURE, RUDDER_GESTURE_S = 4000, 3.0
+
+
 @dataclass(frozen=True)
 class InputCalibration:
     """ArduPilot's radio calibration of one RC input: RCn_MIN, _TRIM, _MAX, _DZ, _REVERSED."""

@@ -38,7 +38,14 @@ from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
 from lerobot_cil.truck.pause_sentinel import PauseSentinel, pause_sentinel
-from lerobot_cil.truck.pwm import InputCalibration, is_valid_pulse, switch_position
+from lerobot_cil.truck.pwm import (
+    RUDDER_GESTURE,
+    STEERING_RANGE,
+    THROTTLE_RANGE,
+    InputCalibration,
+    is_valid_pulse,
+    switch_position,
+)
 from lerobot_cil.truck.safety import CameraFault, LinkFault, OverridesIgnored, TruckFault
 from lerobot_cil.truck.telemetry import ROVER_MODE_NAMES, ROVER_MODES, VehicleState, mode_switch_position
 
@@ -80,11 +87,9 @@ RC_OPTIONS_IGNORE_RECEIVER_FAILSAFE = 2  # bit 2: frames flagged failsafe are us
 # ArduPilot's radio calibration of an RC input channel (RCn_*), read for the overridden ones.
 CALIBRATION_PARAMS = ("MIN", "TRIM", "MAX", "DZ", "REVERSED")
 RANGE_TOLERANCE_US = 20  # robot low/high vs RCn_MIN/MAX: beyond this the scaling differs visibly
-# ArduPilot's arming gesture (RC_Channels::rudder_arm_disarm_check): the steering input beyond
-# RUDDER_GESTURE of its ±STEERING_RANGE for 3 s arms (right; with the throttle input at zero
-# when RC_OPTIONS bit 5 is set, at any throttle without it) or disarms (left; with no forward
-# throttle input, AP_Arming::disarm, and the motors idle).
-RUDDER_GESTURE, STEERING_RANGE, THROTTLE_RANGE = 4000, 4500, 100
+# ArduPilot's arming gesture (pwm.RUDDER_GESTURE) arms with the throttle input at zero when
+# RC_OPTIONS bit 5 is set, at any throttle without it; it disarms with no forward throttle input
+# (AP_Arming::disarm) and the motors idle.
 RC_OPTIONS_ARMING_CHECK_THROTTLE = 5
 CENTRED_AFTER_ARMING_S = 0.5  # the sticks centred this long after the truck was armed hand over
 MODE_CH_MAX = 15  # RC_Channels::flight_mode_channel: MODE_CH 16 (NUM_RC_CHANNELS) is no switch
