@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lerobot_cil.sim import kernels
 from lerobot_cil.sim.town import CELL, OBSTACLE, Town
 from lerobot_cil.sim.vehicle import VehicleParams, VehicleState
 
@@ -88,8 +89,9 @@ class BodyCollider:
         """Body samples on obstacle cells and whether any sample is off the map, per pose."""
         town = self.town
         none = np.zeros(len(poses))
-        rows, cols = town.cells_of(poses[:, :2])
-        if town.clear_of_obstacles(self.reach)[rows, cols].all():
+        if kernels.cells_clear(
+            poses[:, 0], poses[:, 1], town.origin, 1.0 / CELL, town.clear_of_obstacles(self.reach)
+        ):
             return none, none.astype(bool)  # every body is clear of obstacles and of the map's edge
         points = self._points(poses)
         ij = np.floor((points - town.origin) / CELL).astype(np.int64)
@@ -102,20 +104,14 @@ class BodyCollider:
         """`poses` (p, 3) as (x, y, yaw); `cars` (c, 3, 2) disc centres of the other cars;
         `walkers` (w, 2)."""
         static, off_map = self._static(poses)
-        reach = np.abs(poses[:, :2] - poses[0, :2]).max() + self.reach + 1.0  # nothing farther can touch
-        overlap = {}
-        discs = None
-        for name, others, contact in (
-            ("vehicle", cars.reshape(-1, 2), 2 * self.radius),
-            ("pedestrian", walkers.reshape(-1, 2), self.radius + PEDESTRIAN_RADIUS),
-        ):
-            others = others[np.abs(others - poses[0, :2]).max(axis=1) < reach] if len(others) else others
-            overlap[name] = np.zeros(len(poses))
-            if len(others):
-                discs = self.disc_centres(poses) if discs is None else discs  # (p, 3, 2)
-                d = np.linalg.norm(discs[:, :, None] - others[None, None], axis=-1)
-                overlap[name] = np.maximum(0.0, contact - d).sum(axis=(1, 2))
-        return Penetration(static, overlap["vehicle"], overlap["pedestrian"], off_map)
+        cos, sin = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        vehicle = kernels.disc_overlap(
+            poses, cos, sin, self.discs, cars.reshape(-1, 2), 2 * self.radius, self.reach
+        )
+        pedestrian = kernels.disc_overlap(
+            poses, cos, sin, self.discs, walkers.reshape(-1, 2), self.radius + PEDESTRIAN_RADIUS, self.reach
+        )
+        return Penetration(static, vehicle, pedestrian, off_map)
 
     def resolve(
         self, current: VehicleState, candidates: list[VehicleState], cars: np.ndarray, walkers: np.ndarray

@@ -7,10 +7,12 @@ the traffic that produced it.
 import numpy as np
 
 from lerobot_cil.contract import COMMAND_NAMES, FOLLOW
-from lerobot_cil.sim.town import JUNCTION, ROAD, STOP_DISTANCE, Path, Town
+from lerobot_cil.sim import kernels
+from lerobot_cil.sim.town import CELL, JUNCTION, ROAD, STOP_DISTANCE, Path, Town
 
 AHEAD_M = 30.0  # a pedestrian on the road this far in front of the car counts as crossing ahead
 ROAD_REACH_M = 5.5  # ... and on the car's own road: within this distance of its heading line
+_ON_ROAD = np.isin(np.arange(5), (ROAD, JUNCTION))  # by ground class
 
 
 def _roads_out(town: Town, node: int) -> list[tuple[int, np.ndarray]]:
@@ -39,8 +41,8 @@ class EpisodeLog:
     def _junction_at(self, position: np.ndarray) -> int | None:
         if not len(self._nodes):
             return None
-        inside = np.abs(self._centres - position).max(axis=1) <= STOP_DISTANCE
-        return int(self._nodes[np.argmax(inside)]) if inside.any() else None
+        k = kernels.first_within(self._centres, float(position[0]), float(position[1]), STOP_DISTANCE)
+        return int(self._nodes[k]) if k >= 0 else None
 
     def _road_toward(self, node: int, position: np.ndarray) -> int | None:
         """The neighbour whose road leaves `node` toward `position` (the first or last pose in the
@@ -81,13 +83,13 @@ class EpisodeLog:
         self._command = command
         self._last_position = position
         if len(walkers):
-            rel = walkers - position
-            forward = rel @ heading
-            side = np.abs(rel[:, 0] * heading[1] - rel[:, 1] * heading[0])
-            near = (forward > 0) & (forward <= AHEAD_M) & (side <= ROAD_REACH_M)
-            if near.any():
-                on_road = np.isin(self.town.classify(walkers[near]), (ROAD, JUNCTION))
-                self.pedestrians_ahead.update(np.flatnonzero(near)[on_road].tolist())
+            town = self.town
+            ahead = kernels.on_road_ahead(
+                np.ascontiguousarray(walkers, dtype=np.float64), float(position[0]), float(position[1]),
+                float(heading[0]), float(heading[1]), AHEAD_M, ROAD_REACH_M, town.origin, 1.0 / CELL, town.cls,
+                _ON_ROAD,
+            )  # fmt: skip
+            self.pedestrians_ahead.update(ahead.tolist())
 
     def record(self) -> dict:
         """The log so far; a junction the car is still in (stopped or stuck there) has `taken`

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lerobot_cil.sim import kernels
 from lerobot_cil.sim.planner import Progress, Route
 from lerobot_cil.sim.vehicle import Vehicle
 
@@ -59,18 +60,17 @@ class Expert:
         # front bumper counts (something beside the car is passing, and waiting for it would
         # deadlock). Walkers on the sidewalk are 3 m from the lane centre, outside the margin.
         f0, f1 = path.s.searchsorted(s + 2.25, side="right"), path.s.searchsorted(s + 27.0, side="left")
-        pts, along = path.points[f0:f1], path.s[f0:f1] - s
+        pts = path.points[f0:f1]
         here = path.points[min(i0, len(path.s) - 1)]
         for points, margin in ((obstacles, 2.4), (walkers, 2.6)):
             if points is None or not len(points) or not len(pts):
                 continue
-            nearby = points[np.abs(points - here).max(axis=1) < 30.0]  # only these can be on the next 27 m
-            if not len(nearby):
-                continue
-            d = nearby[:, None, :] - pts[None]
-            blocked = ((d[..., 0] ** 2 + d[..., 1] ** 2) < margin**2).any(axis=0)
-            if blocked.any():
-                gap = along[int(np.argmax(blocked))] - 4.5
+            # Only what is within 30 m of the car can be on its next 27 m.
+            first = kernels.blocked_along(
+                pts, here, np.ascontiguousarray(points, dtype=np.float64), margin**2, 30.0
+            )
+            if first >= 0:
+                gap = float(path.s[f0 + first]) - s - 4.5
                 target = min(target, max(0.0, np.sqrt(max(0.0, 2 * 3.0 * (gap - p.stop_gap)))))
         # Wait before an intersection another car is crossing.
         junction = self.next_intersection(s)

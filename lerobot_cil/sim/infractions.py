@@ -15,7 +15,8 @@ from functools import cache
 
 import numpy as np
 
-from lerobot_cil.sim.town import OBSTACLE, OFFROAD, ROAD, SIDEWALK, Town
+from lerobot_cil.sim import kernels
+from lerobot_cil.sim.town import CELL, OBSTACLE, OFFROAD, ROAD, SIDEWALK, Town
 from lerobot_cil.sim.vehicle import Vehicle, VehicleParams
 
 OPPOSITE_LANE_THRESHOLD = 0.4
@@ -48,7 +49,10 @@ class Infractions:
         return any(self.as_dict().values())
 
 
-_OFF_THE_ROAD = np.isin(np.arange(5), (SIDEWALK, OFFROAD, OBSTACLE))  # by ground class
+# By ground class, for the compiled check.
+_ROAD = np.isin(np.arange(5), (ROAD,))
+_OFF_THE_ROAD = np.isin(np.arange(5), (SIDEWALK, OFFROAD, OBSTACLE))
+_OBSTACLE = np.isin(np.arange(5), (OBSTACLE,))
 
 
 @cache
@@ -61,27 +65,16 @@ def _body_offsets(params: VehicleParams) -> np.ndarray:
     )
 
 
-def body_points(vehicle: Vehicle) -> np.ndarray:
-    """Corners, centre and the midpoints of the sides: (9, 2)."""
-    s = vehicle.state
-    c, n = math.cos(s.yaw), math.sin(s.yaw)
-    local = _body_offsets(vehicle.params)
-    return np.stack(
-        [s.x + c * local[:, 0] - n * local[:, 1], s.y + n * local[:, 0] + c * local[:, 1]], axis=1
-    )
-
-
 def check(town: Town, vehicle: Vehicle, contacts: dict[str, bool] | None = None) -> Infractions:
     """The infractions of the car's current pose; `contacts`: {static, vehicle, pedestrian} from
     the collider (none given: only static objects, read from the ground raster)."""
-    cells = town.cells_of(body_points(vehicle))
-    cls = town.cls[cells]
-    heading = np.array([math.cos(vehicle.state.yaw), math.sin(vehicle.state.yaw)])
-    against = (cls == ROAD) & (town.lane_dir[cells] @ heading < -0.3)
-    opposite_share = float(against.mean())
-    sidewalk_share = float(_OFF_THE_ROAD[cls].mean())
+    s = vehicle.state
+    opposite_share, sidewalk_share, on_obstacle = kernels.body_ground(
+        s.x, s.y, math.cos(s.yaw), math.sin(s.yaw), _body_offsets(vehicle.params), town.origin,
+        1.0 / CELL, town.cls, town.lane_dir, _ROAD, _OFF_THE_ROAD, _OBSTACLE,
+    )  # fmt: skip
     if contacts is None:
-        contacts = {"static": bool((cls == OBSTACLE).any()), "vehicle": False, "pedestrian": False}
+        contacts = {"static": on_obstacle, "vehicle": False, "pedestrian": False}
     return Infractions(
         collision_vehicle=contacts["vehicle"],
         collision_pedestrian=contacts["pedestrian"],

@@ -2,14 +2,15 @@
 
 Traffic cars move along lanes and connectors, walkers along road centre lines; each agent is a
 (piece, arc length) pair. Looking poses up one agent at a time costs a Python call per agent and
-step; `PackedPaths.pose` does them all with one `searchsorted`.
+step; `PackedPaths.pose` does them all in one compiled loop (`kernels.path_poses`).
 """
 
 import numpy as np
 
+from lerobot_cil.sim import kernels
 from lerobot_cil.sim.town import Path
 
-_KEY_SPAN = 1.0e4  # metres: longer than any piece, so `piece * span + s` orders every point
+_KEY_SPAN = kernels.KEY_SPAN
 
 
 class PackedPaths:
@@ -20,7 +21,8 @@ class PackedPaths:
             raise ValueError(f"paths must have two points or more and be shorter than {_KEY_SPAN:.0f} m")
         counts = np.array([len(p.points) for p in paths])
         self.start = np.concatenate([[0], np.cumsum(counts)[:-1]])  # first point of each piece
-        self.last_segment = self.start + counts - 2  # first point of each piece's last segment
+        # The first point of each piece's last segment.
+        self.last_segment = (self.start + counts - 2).astype(np.int64)
         self.length = np.array([p.length for p in paths])
         self.points = np.concatenate([p.points for p in paths])
         self.s = np.concatenate([p.s for p in paths])
@@ -29,13 +31,15 @@ class PackedPaths:
         self._delta = np.diff(self.points, axis=0, append=self.points[-1:])
         self._span = np.maximum(np.hypot(self._delta[:, 0], self._delta[:, 1]), 1e-9)
         self._direction = self._delta / self._span[:, None]
+        # What the compiled lookups take, in their order (`kernels.path_pose`).
+        self.arrays = (self._key, self.s, self.points, self._delta, self._span, self._direction)
+        self.arrays += (self.length, self.last_segment)
 
     def pose(self, piece: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (..., 2) and unit directions (..., 2) at arc length `s` (clamped to the
         piece) along `piece`, arrays of the same shape."""
-        s = np.minimum(np.maximum(s, 0.0), self.length[piece])
-        i = np.minimum(
-            self._key.searchsorted(piece * _KEY_SPAN + s, side="right") - 1, self.last_segment[piece]
-        )
-        w = (s - self.s[i]) / self._span[i]
-        return self.points[i] + self._delta[i] * w[..., None], self._direction[i]
+        piece, s = np.asarray(piece, dtype=np.int64), np.asarray(s, dtype=np.float64)
+        if s.shape != piece.shape:
+            s = np.broadcast_to(s, piece.shape)
+        position, heading = kernels.path_poses(*self.arrays, piece.reshape(-1), s.reshape(-1))
+        return position.reshape(*piece.shape, 2), heading.reshape(*piece.shape, 2)

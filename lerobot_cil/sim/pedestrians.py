@@ -13,6 +13,7 @@ from functools import cache
 
 import numpy as np
 
+from lerobot_cil.sim import kernels
 from lerobot_cil.sim.network import PackedPaths
 from lerobot_cil.sim.town import ROAD_HALF_WIDTH, SIDEWALK_WIDTH, Path, Town, right_normal
 
@@ -29,13 +30,6 @@ BODY_CLEARANCE = 1.4  # ... and from any vehicle's, stopped ones too: it never w
 MOVING = 0.5  # m/s: a vehicle slower than this has stopped (for the walker to pass in front)
 TURN_BACK_S = 2.0  # a crossing walker kept waiting this long by a stopped vehicle goes back
 RADIUS = 0.3
-
-
-def _nearest_squared(points: np.ndarray, others: np.ndarray) -> np.ndarray:
-    """Squared distance from each of `points` (k, 2) to the nearest of `others` (m, 2)."""
-    dx = points[:, None, 0] - others[None, :, 0]
-    dy = points[:, None, 1] - others[None, :, 1]
-    return (dx * dx + dy * dy).min(axis=1)
 
 
 @cache
@@ -75,7 +69,7 @@ class Pedestrians:
         self.lateral = self.side * SIDEWALK_OFFSET  # signed offset from the centre line (+: right)
         self.crossing = np.zeros(len(edge), dtype=bool)
         self.waited = np.zeros(len(edge))  # seconds a crossing walker has been held up
-        self._edge_length = self.paths.length[self.edge]
+        self._high = self.paths.length[self.edge] - JUNCTION_CLEARANCE  # the far end of the walk
         self._positions: np.ndarray | None = None
 
     def __len__(self) -> int:
@@ -113,29 +107,25 @@ class Pedestrians:
         if not len(self):
             return
         # Crossing walkers move towards the far sidewalk unless a vehicle is in the way.
-        here = self.positions()
-        target = -self.side * SIDEWALK_OFFSET
-        stride = self.speed * dt * np.sign(target - self.lateral)
-        moving = self.crossing.copy()
-        if len(bodies) and moving.any():
-            k = np.flatnonzero(moving)
-            after = self._centre[k] + self._normal[k] * (self.lateral[k] + stride[k])[:, None]
-            d_now, d_after = _nearest_squared(here[k], bodies), _nearest_squared(after, bodies)
-            moving_bodies = bodies[body_speeds >= MOVING]
-            d_moving = (
-                _nearest_squared(after, moving_bodies) if len(moving_bodies) else np.full(len(k), np.inf)
-            )
-            clear = (d_after >= BODY_CLEARANCE**2) & (d_moving >= KEEP_OFF**2)
-            moving[k] = clear | (d_after > d_now)  # never towards a vehicle that close
-            held = ~moving[k] & (d_moving >= KEEP_OFF**2)  # by stopped vehicles only
-            self.waited[k] = np.where(held, self.waited[k] + dt, 0.0)
-            back = k[self.waited[k] >= TURN_BACK_S]
-            self.side[back], self.waited[back] = -self.side[back], 0.0  # the way it came is the target now
-        arrived = moving & (np.abs(target - self.lateral) <= np.abs(stride))
-        self.lateral = np.where(moving, self.lateral + stride, self.lateral)
-        self.lateral[arrived] = target[arrived]
-        self.side[arrived] = -self.side[arrived]
-        self.crossing[arrived] = False
+        here = self.positions()  # also the centre line and normal under each walker
+        arrived = kernels.walkers_cross(
+            here,
+            self._centre,
+            self._normal,
+            self.lateral,
+            self.side,
+            self.speed,
+            self.crossing,
+            self.waited,
+            np.ascontiguousarray(bodies, dtype=np.float64).reshape(-1, 2),
+            np.asarray(body_speeds, dtype=np.float64),
+            dt,
+            SIDEWALK_OFFSET,
+            MOVING,
+            BODY_CLEARANCE**2,
+            KEEP_OFF**2,
+            TURN_BACK_S,
+        )
         # The others walk along the sidewalk, turning back before the junctions, and now and then
         # decide to cross.
         walking = ~self.crossing & ~arrived
@@ -144,9 +134,5 @@ class Pedestrians:
             if self._may_cross(int(k), vehicles, headings, speeds):
                 self.crossing[k] = True
         walking &= ~self.crossing
-        self.s = np.where(walking, self.s + self.direction * self.speed * dt, self.s)
-        low, high = JUNCTION_CLEARANCE, self._edge_length - JUNCTION_CLEARANCE
-        turn = walking & ((self.s < low) | (self.s > high))
-        self.direction[turn] = -self.direction[turn]
-        self.s = np.minimum(np.maximum(self.s, low), high)
+        kernels.walkers_walk(self.s, self.direction, self.speed, walking, dt, JUNCTION_CLEARANCE, self._high)
         self._positions = None

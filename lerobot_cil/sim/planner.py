@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lerobot_cil.contract import FOLLOW
+from lerobot_cil.sim import kernels
 from lerobot_cil.sim.town import Connector, Path, Town
 
 COMMAND_DISTANCE = 20.0  # metres before a junction at which its command starts
@@ -154,8 +155,7 @@ class Progress:
     def update(self, position: np.ndarray) -> float:
         pts = self.route.path.points
         lo, hi = max(0, self.index - 10), min(len(pts), self.index + 80)
-        d = pts[lo:hi] - position
-        self.index = lo + int((d[:, 0] ** 2 + d[:, 1] ** 2).argmin())
+        self.index = kernels.nearest_point(pts, lo, hi, float(position[0]), float(position[1]))
         return float(self.route.path.s[self.index])
 
     @property

@@ -7,8 +7,9 @@ collisions, infractions, the expert), (b) rendering alone, and (c) whole steps w
 (`Simulation.step` with a renderer, the path collection and the benchmark use), for one camera and
 for three. For whole steps it also reports the share of their time spent in the renderer (placing
 the cars and walkers, drawing, reading the frames back) and so the most steps/s that any speed-up
-of the rest could reach. Time nothing while other jobs load the CPU; compare versions side by side
-in one run.
+of the rest could reach. First it times 5 steps on their own: the first steps of a process load
+the simulator's compiled loops (`kernels.py`; the very first run compiles them). Time nothing
+while other jobs load the CPU; compare versions side by side in one run.
 """
 
 import argparse
@@ -74,7 +75,10 @@ def measure(
     from lerobot_cil.sim.render import TownRenderer
 
     town = make_town(town_name)
-    out = {"no cameras": _drive(town, steps, seed, vehicles, pedestrians)[0]}
+    start = time.perf_counter()
+    _drive(town, 5, seed, vehicles, pedestrians)  # loads the compiled kernels (compiles them once)
+    out = {"first 5 steps": time.perf_counter() - start}
+    out["no cameras"] = _drive(town, steps, seed, vehicles, pedestrians)[0]
     for cameras in (("center",), CAMERA_NAMES):
         n = len(cameras)
         renderer = TownRenderer(town, cameras)
@@ -93,6 +97,8 @@ def measure(
 def _line(town: str, name: str, value: float) -> str:
     if name.endswith("share"):
         return f"{town} {name:<30} {value:8.0%} of the step"
+    if name.startswith("first"):
+        return f"{town} {name:<30} {value:8.2f} s (once per process: the compiled kernels load)"
     if name.endswith("bound"):
         return f"{town} {name:<30} {value:8.0f} steps/s at most, were the rest free"
     return f"{town} {name:<30} {value:8.0f} steps/s"

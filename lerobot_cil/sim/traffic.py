@@ -13,6 +13,8 @@ from functools import cache
 import numpy as np
 
 from lerobot_cil.contract import STRAIGHT
+from lerobot_cil.sim import kernels
+from lerobot_cil.sim.collisions import disc_offsets
 from lerobot_cil.sim.network import PackedPaths
 from lerobot_cil.sim.town import Town
 from lerobot_cil.sim.vehicle import VehicleParams
@@ -84,6 +86,7 @@ class Traffic:
         self.holding = np.zeros(n, dtype=bool)  # whether a car holds that node
         self._at_junction = np.array([town.is_intersection(v) for v in range(len(town.nodes))])
         self._poses: tuple[np.ndarray, np.ndarray] | None = None
+        self._circles: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.roads)
@@ -109,9 +112,10 @@ class Traffic:
 
     def circles(self) -> np.ndarray:
         """(cars, 3, 2) disc centres of every car's body, as for the ego car."""
-        position, heading = self.poses()
-        offset = CAR.length / 2 - CAR.width / 2
-        return position[:, None] + np.array([-offset, 0.0, offset])[None, :, None] * heading[:, None]
+        if self._circles is None:
+            position, heading = self.poses()
+            self._circles = position[:, None] + disc_offsets(CAR)[None, :, None] * heading[:, None]
+        return self._circles
 
     # --- intersections: one vehicle at a time, granted on request -----------------------------
 
@@ -139,28 +143,20 @@ class Traffic:
         """Free distance ahead of every car's front bumper along its path: anything within
         PATH_CLEARANCE of the path (other cars, walkers, the ego car; for yielding cars also where
         the ego car is about to be) is kept clear of. What is beside a car is passing it."""
-        n = len(self)
-        length = self.paths.length[self.piece][:, None]
-        along = self.s[:, None] + LOOK_AHEAD
-        beyond = along > length
-        piece = np.where(beyond, self.next_piece[:, None], self.piece[:, None])
-        points, _ = self.paths.pose(piece, np.where(beyond, along - length, along))  # (n, K, 2)
-        centres = self.centres()
-        obstacles = np.concatenate([centres, ego_discs, walkers, ego_ahead[None]])
-        # Only what is near a car can be on its next LOOK_AHEAD metres.
-        dx = centres[:, None, 0] - obstacles[None, :, 0]
-        dy = centres[:, None, 1] - obstacles[None, :, 1]
-        near = dx * dx + dy * dy < (LOOK_AHEAD[-1] + PATH_CLEARANCE) ** 2
-        near[np.arange(n), np.arange(n)] = False  # a car is not in its own way
-        near[~self.yields, -1] = False  # only yielding drivers leave room for the ego car
-        cars, others = np.nonzero(near)
-        gaps = np.full(n, np.inf)
-        if len(cars):
-            d = points[cars] - obstacles[others][:, None, :]  # (pairs, K, 2)
-            hit = (d[..., 0] ** 2 + d[..., 1] ** 2) < PATH_CLEARANCE**2
-            first = np.where(hit.any(axis=1), LOOK_AHEAD[hit.argmax(axis=1)] - CAR.length / 2, np.inf)
-            np.minimum.at(gaps, cars, first)
-        return gaps
+        obstacles = np.concatenate([self.centres(), ego_discs, walkers, ego_ahead[None]])
+        return kernels.traffic_gaps(
+            *self.paths.arrays,
+            self.piece,
+            self.s,
+            self.next_piece,
+            self.yields,
+            self.centres(),
+            obstacles,
+            LOOK_AHEAD,
+            (LOOK_AHEAD[-1] + PATH_CLEARANCE) ** 2,  # only what is this near a car can be on its path
+            PATH_CLEARANCE**2,
+            CAR.length / 2,
+        )
 
     def step(
         self,
@@ -175,27 +171,21 @@ class Traffic:
             return
         walkers = np.zeros((0, 2)) if walkers is None else walkers
         gaps = self._gaps(ego_discs, ego_ahead, walkers)
-        length = self.paths.length[self.piece]
-        target = self.cruise * np.where(self._slow[self.piece], 0.6, 1.0)
-        target = np.minimum(target, np.maximum(0.0, 0.8 * (gaps - 2.5)))
+        target, remaining, approaching, asks = kernels.traffic_targets(
+            self.paths.length, self._slow, self._at_junction, self.piece, self.s, self.speed, self.cruise,
+            self.on_connector, self.holding, self.next_junction, gaps,
+        )  # fmt: skip
         # Before an intersection: ask for it once close and nothing is in between; wait until granted.
-        remaining = length - self.s
-        approaching = ~self.on_connector & self._at_junction[self.next_junction]
-        asks = approaching & ~self.holding & (remaining <= self.speed**2 / 8.0 + 3.0) & (gaps >= remaining)
         for k in np.flatnonzero(asks):
             self.holding[k] = self.request(int(self.next_junction[k]), int(k), bool(self.yields[k]))
-        waiting = approaching & ~self.holding
-        stop_before = np.sqrt(2 * 3.0 * np.maximum(0.0, remaining - 0.5))
-        target = np.where(waiting, np.minimum(target, stop_before), target)
-        accel = np.minimum(np.maximum((target - self.speed) / dt, -6.0), 2.0)
-        self.speed = np.maximum(0.0, self.speed + accel * dt)
         # Solid: never further than what is in the way, whatever the speed.
-        distance = np.minimum(self.speed * dt, np.maximum(0.0, gaps - STOP_MARGIN))
-        self.speed = np.minimum(self.speed, distance / dt)
-        self.s += distance
+        kernels.traffic_move(
+            target, remaining, approaching, self.holding, self.speed, self.s, gaps, dt, STOP_MARGIN
+        )
+        length = self.paths.length[self.piece]
         for k in np.flatnonzero(self.s > length):
             self._next_piece(int(k))
-        self._poses = None
+        self._poses = self._circles = None
 
     def _next_piece(self, k: int) -> None:
         while self.s[k] > self.paths.length[self.piece[k]]:

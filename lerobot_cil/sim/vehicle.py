@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lerobot_cil.sim import kernels
+
 MAX_SUBSTEP_M = 0.3  # metres the car may move in one integration substep
 
 
@@ -65,25 +67,12 @@ class Vehicle:
         target = -steering * p.max_steer  # +1 (right) is a clockwise, negative, wheel angle
         fastest = min(p.max_speed, s.speed + p.max_accel * dt)
         n = max(p.substeps, math.ceil(fastest * dt / MAX_SUBSTEP_M))
-        h = dt / n
-        yaw, speed, steer = s.yaw, s.speed, s.steer
-        # The bicycle turns about its rear axle (half a wheelbase behind the body's centre, the
-        # state's position): the rear moves along the heading, the front swings.
-        back = p.wheelbase / 2
-        rx, ry = s.x - back * math.cos(yaw), s.y - back * math.sin(yaw)
         accel = throttle * (p.max_accel if throttle > 0 else p.max_brake)
-        out = []
-        for _ in range(n):
-            steer += min(max(target - steer, -p.max_steer_rate * h), p.max_steer_rate * h)
-            a = accel - (p.rolling + p.drag * speed * speed if speed > 0 else 0.0)
-            speed = min(max(speed + a * h, 0.0), p.max_speed)
-            turn = speed / p.wheelbase * math.tan(steer) * h
-            rx += speed * math.cos(yaw + turn / 2) * h
-            ry += speed * math.sin(yaw + turn / 2) * h
-            yaw += turn
-            x, y = rx + back * math.cos(yaw), ry + back * math.sin(yaw)
-            out.append(VehicleState(x, y, (yaw + math.pi) % (2 * math.pi) - math.pi, speed, steer))
-        return out
+        states = kernels.bicycle_substeps(
+            s.x, s.y, s.yaw, s.speed, s.steer, target, accel, n, dt / n, p.wheelbase, p.max_steer_rate,
+            p.rolling, p.drag, p.max_speed,
+        )  # fmt: skip
+        return [VehicleState(*row) for row in states.tolist()]
 
     def footprint(self) -> np.ndarray:
         """The four corners and the centre of the body, (5, 2)."""

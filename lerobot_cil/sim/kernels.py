@@ -1,0 +1,314 @@
+"""The simulator step's inner loops, compiled (numba; cached on disk after the first run, which
+compiles them in about 7 s).
+
+Traffic, walkers and the ego car's checks handle a few dozen agents, so a numpy expression over
+them costs its call overhead, not its arithmetic: the step made some 480 Python and numpy calls.
+These loops do the same float64 arithmetic with the same comparisons, in the same order except
+for a few sums and two-term dot products (numpy sums pairwise and its matmul may fuse multiply-adds)
+whose results only meet thresholds, so a seed drives the same episode as before them (tested).
+Trigonometry that was numpy's stays numpy's, in the callers: its vectorised sin and cos may
+differ from the C library's in the last bit; what was Python's `math` is the C library's here too.
+Ground classes come in as lookup tables, not globals: numba would freeze a global into the cached
+code, and the cache only notices changes to this file.
+"""
+
+import math
+
+import numpy as np
+from numba import njit
+
+KEY_SPAN = 1.0e4  # metres: longer than any piece, so `piece * span + s` orders every point
+
+
+@njit(cache=True)
+def path_pose(key, seg_s, points, delta, span, direction, length, last_segment, piece, s):
+    """(x, y, dx, dy) at arc length `s` (clamped to the piece) along packed `piece`."""
+    s = min(max(s, 0.0), length[piece])
+    i = min(np.searchsorted(key, piece * KEY_SPAN + s, side="right") - 1, last_segment[piece])
+    w = (s - seg_s[i]) / span[i]
+    return points[i, 0] + delta[i, 0] * w, points[i, 1] + delta[i, 1] * w, direction[i, 0], direction[i, 1]
+
+
+@njit(cache=True)
+def path_poses(key, seg_s, points, delta, span, direction, length, last_segment, pieces, s):
+    """`path_pose` of every (piece, s): positions (n, 2) and unit directions (n, 2)."""
+    n = len(pieces)
+    position, heading = np.empty((n, 2)), np.empty((n, 2))
+    for k in range(n):
+        x, y, dx, dy = path_pose(
+            key, seg_s, points, delta, span, direction, length, last_segment, pieces[k], s[k]
+        )
+        position[k, 0], position[k, 1], heading[k, 0], heading[k, 1] = x, y, dx, dy
+    return position, heading
+
+
+@njit(cache=True)
+def traffic_gaps(
+    key, seg_s, points, delta, span, direction, length, last_segment,
+    piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length,
+):  # fmt: skip
+    """Free distance ahead of every car's front bumper (see `Traffic._gaps`). `obstacles`: the
+    cars' centres first (a car skips itself), the ego car's `ahead` point last (only yielding
+    drivers keep clear of it)."""
+    n, m, k_count = len(piece), len(obstacles), len(look_ahead)
+    gaps = np.full(n, np.inf)
+    path = np.empty((k_count, 2))
+    for i in range(n):
+        ready = False
+        for j in range(m):
+            if j == i or (j == m - 1 and not yields[i]):
+                continue
+            dx, dy = centres[i, 0] - obstacles[j, 0], centres[i, 1] - obstacles[j, 1]
+            if not dx * dx + dy * dy < near2:
+                continue
+            if not ready:  # the car's path ahead, onto the next piece past this one's end
+                for k in range(k_count):
+                    along, p = s[i] + look_ahead[k], piece[i]
+                    if along > length[p]:
+                        along, p = along - length[p], next_piece[i]
+                    x, y, _, _ = path_pose(
+                        key, seg_s, points, delta, span, direction, length, last_segment, p, along
+                    )
+                    path[k, 0], path[k, 1] = x, y
+                ready = True
+            for k in range(k_count):
+                ex, ey = path[k, 0] - obstacles[j, 0], path[k, 1] - obstacles[j, 1]
+                if ex * ex + ey * ey < clearance2:
+                    gaps[i] = min(gaps[i], look_ahead[k] - half_length)
+                    break
+    return gaps
+
+
+@njit(cache=True)
+def nearest_squared(x, y, others):
+    """Squared distance from (x, y) to the nearest of `others` (m, 2); inf for none."""
+    best = np.inf
+    for j in range(len(others)):
+        dx, dy = x - others[j, 0], y - others[j, 1]
+        best = min(best, dx * dx + dy * dy)
+    return best
+
+
+@njit(cache=True)
+def walkers_cross(
+    here, centre, normal, lateral, side, speed, crossing, waited, bodies, body_speeds,
+    dt, offset, moving_speed, body_clearance2, keep_off2, turn_back_s,
+):  # fmt: skip
+    """The crossing walkers' stride (see `Pedestrians.step`); updates `lateral`, `side`,
+    `crossing` and `waited` in place and returns which walkers arrived on the far side."""
+    n = len(lateral)
+    moving_bodies = bodies[body_speeds >= moving_speed]
+    arrived = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        if not crossing[k]:
+            continue
+        target = -side[k] * offset
+        stride = speed[k] * dt * np.sign(target - lateral[k])
+        moving = True
+        if len(bodies):
+            after = lateral[k] + stride
+            ax, ay = centre[k, 0] + normal[k, 0] * after, centre[k, 1] + normal[k, 1] * after
+            d_now, d_after = nearest_squared(here[k, 0], here[k, 1], bodies), nearest_squared(ax, ay, bodies)
+            d_moving = nearest_squared(ax, ay, moving_bodies)
+            clear = d_after >= body_clearance2 and d_moving >= keep_off2
+            moving = clear or d_after > d_now  # never towards a vehicle that close
+            held = not moving and d_moving >= keep_off2  # by stopped vehicles only
+            waited[k] = waited[k] + dt if held else 0.0
+            if waited[k] >= turn_back_s:
+                side[k], waited[k] = -side[k], 0.0  # the way it came is the target now
+        if moving:
+            arrived[k] = abs(target - lateral[k]) <= abs(stride)
+            lateral[k] = target if arrived[k] else lateral[k] + stride
+            if arrived[k]:
+                side[k] = -side[k]
+                crossing[k] = False
+    return arrived
+
+
+@njit(cache=True)
+def walkers_walk(s, direction, speed, walking, dt, low, high):
+    """The walkers on the sidewalk step along it, turning back before the junctions (in place)."""
+    for k in range(len(s)):
+        if walking[k]:
+            s[k] = s[k] + direction[k] * speed[k] * dt
+            if s[k] < low or s[k] > high[k]:
+                direction[k] = -direction[k]
+        s[k] = min(max(s[k], low), high[k])
+
+
+@njit(cache=True)
+def disc_overlap(poses, cos, sin, offsets, others, contact, reach):
+    """Summed overlap `contact - distance` of each pose's body discs (at `offsets` along its
+    heading (cos, sin)) with `others` (m, 2); (p,). `reach`: from a body's centre to its farthest
+    corner; nothing farther than that and a metre from every pose (a square) can touch."""
+    spread = 0.0
+    for q in range(len(poses)):
+        spread = max(spread, abs(poses[q, 0] - poses[0, 0]), abs(poses[q, 1] - poses[0, 1]))
+    reach = spread + reach + 1.0
+    total = np.zeros(len(poses))
+    for j in range(len(others)):
+        ox, oy = others[j, 0], others[j, 1]
+        if not max(abs(ox - poses[0, 0]), abs(oy - poses[0, 1])) < reach:
+            continue
+        for q in range(len(poses)):
+            for d in range(len(offsets)):
+                dx = poses[q, 0] + offsets[d] * cos[q] - ox
+                dy = poses[q, 1] + offsets[d] * sin[q] - oy
+                total[q] += max(0.0, contact - np.sqrt(dx * dx + dy * dy))
+    return total
+
+
+@njit(cache=True)
+def cells_clear(x, y, origin, inverse_cell, clear):
+    """Whether every (x[i], y[i]) lies on a cell of the boolean raster `clear` (clipped to it)."""
+    rows, cols = clear.shape
+    for i in range(len(x)):
+        c = min(max(int((x[i] - origin[0]) * inverse_cell), 0), cols - 1)
+        r = min(max(int((y[i] - origin[1]) * inverse_cell), 0), rows - 1)
+        if not clear[r, c]:
+            return False
+    return True
+
+
+@njit(cache=True)
+def blocked_along(path_points, here, others, margin2, window):
+    """Index into `path_points` of the first point within sqrt(margin2) of any of `others` within
+    `window` (a square) of `here`; -1 for none."""
+    first = len(path_points)
+    for j in range(len(others)):
+        ox, oy = others[j, 0], others[j, 1]
+        if not max(abs(ox - here[0]), abs(oy - here[1])) < window:
+            continue
+        for k in range(min(first, len(path_points))):
+            dx, dy = ox - path_points[k, 0], oy - path_points[k, 1]
+            if dx * dx + dy * dy < margin2:
+                first = k
+                break
+    return first if first < len(path_points) else -1
+
+
+@njit(cache=True)
+def body_ground(
+    x, y, cos, sin, offsets, origin, inverse_cell, cls, lane_dir, is_road, is_off_road, is_obstacle
+):
+    """Of the body's sample points (`offsets` in the car's frame, forward and left): the share on
+    a road lane against the heading, the share off the road, and whether any is on an obstacle;
+    `is_road`, `is_off_road`, `is_obstacle`: booleans by ground class."""
+    rows, cols = cls.shape
+    against, off_road, on_obstacle = 0, 0, False
+    for k in range(len(offsets)):
+        px = x + cos * offsets[k, 0] - sin * offsets[k, 1]
+        py = y + sin * offsets[k, 0] + cos * offsets[k, 1]
+        c = min(max(int((px - origin[0]) * inverse_cell), 0), cols - 1)
+        r = min(max(int((py - origin[1]) * inverse_cell), 0), rows - 1)
+        ground = cls[r, c]
+        if is_road[ground] and float(lane_dir[r, c, 0]) * cos + float(lane_dir[r, c, 1]) * sin < -0.3:
+            against += 1
+        if is_off_road[ground]:
+            off_road += 1
+        on_obstacle |= is_obstacle[ground]
+    return against / len(offsets), off_road / len(offsets), on_obstacle
+
+
+@njit(cache=True)
+def traffic_targets(
+    length, slow, at_junction, piece, s, speed, cruise, on_connector, holding, next_junction, gaps
+):
+    """Each car's target speed (cruise, slower on turns, short of what is in its way), the
+    distance left on its piece, whether it approaches an intersection, and whether it asks for
+    that intersection now (close, nothing in between, not yet granted)."""
+    n = len(piece)
+    target, remaining = np.empty(n), np.empty(n)
+    approaching, asks = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        target[k] = min(cruise[k] * (0.6 if slow[piece[k]] else 1.0), max(0.0, 0.8 * (gaps[k] - 2.5)))
+        remaining[k] = length[piece[k]] - s[k]
+        approaching[k] = not on_connector[k] and at_junction[next_junction[k]]
+        asks[k] = (
+            approaching[k]
+            and not holding[k]
+            and remaining[k] <= speed[k] * speed[k] / 8.0 + 3.0
+            and gaps[k] >= remaining[k]
+        )
+    return target, remaining, approaching, asks
+
+
+@njit(cache=True)
+def traffic_move(target, remaining, approaching, holding, speed, s, gaps, dt, stop_margin):
+    """The cars accelerate towards their targets (stopping before an intersection they wait for)
+    and move along their pieces, never further than what is in the way (`speed`, `s` in place)."""
+    for k in range(len(s)):
+        goal = target[k]
+        if approaching[k] and not holding[k]:
+            goal = min(goal, np.sqrt(2 * 3.0 * max(0.0, remaining[k] - 0.5)))
+        accel = min(max((goal - speed[k]) / dt, -6.0), 2.0)
+        v = max(0.0, speed[k] + accel * dt)
+        distance = min(v * dt, max(0.0, gaps[k] - stop_margin))
+        speed[k] = min(v, distance / dt)
+        s[k] += distance
+
+
+@njit(cache=True)
+def first_within(centres, x, y, radius):
+    """Index of the first of `centres` (m, 2) within `radius` (a square) of (x, y); -1 for none."""
+    for j in range(len(centres)):
+        if max(abs(centres[j, 0] - x), abs(centres[j, 1] - y)) <= radius:
+            return j
+    return -1
+
+
+@njit(cache=True)
+def on_road_ahead(walkers, x, y, hx, hy, ahead, reach, origin, inverse_cell, cls, on_road):
+    """Indices of the walkers on the road in front of the car at (x, y) heading (hx, hy): at
+    most `ahead` metres forward and `reach` to either side of its heading line; `on_road`:
+    booleans by ground class."""
+    rows, cols = cls.shape
+    found = np.empty(len(walkers), dtype=np.int64)
+    count = 0
+    for j in range(len(walkers)):
+        rx, ry = walkers[j, 0] - x, walkers[j, 1] - y
+        forward = rx * hx + ry * hy
+        if not (forward > 0 and forward <= ahead and abs(rx * hy - ry * hx) <= reach):
+            continue
+        c = min(max(int((walkers[j, 0] - origin[0]) * inverse_cell), 0), cols - 1)
+        r = min(max(int((walkers[j, 1] - origin[1]) * inverse_cell), 0), rows - 1)
+        if on_road[cls[r, c]]:
+            found[count] = j
+            count += 1
+    return found[:count]
+
+
+@njit(cache=True)
+def bicycle_substeps(
+    x, y, yaw, speed, steer, target, accel, n, h, wheelbase, steer_rate, rolling, drag, max_speed
+):
+    """`n` integration substeps of `h` seconds of the kinematic bicycle (see `Vehicle.substeps`):
+    (n, 5) rows of (x, y, yaw, speed, steer). It turns about its rear axle, half a wheelbase
+    behind the body's centre (the state's position): the rear moves along the heading, the front
+    swings."""
+    out = np.empty((n, 5))
+    back = wheelbase / 2
+    rx, ry = x - back * math.cos(yaw), y - back * math.sin(yaw)
+    for k in range(n):
+        steer += min(max(target - steer, -steer_rate * h), steer_rate * h)
+        a = accel - (rolling + drag * speed * speed if speed > 0 else 0.0)
+        speed = min(max(speed + a * h, 0.0), max_speed)
+        turn = speed / wheelbase * math.tan(steer) * h
+        rx += speed * math.cos(yaw + turn / 2) * h
+        ry += speed * math.sin(yaw + turn / 2) * h
+        yaw += turn
+        out[k, 0], out[k, 1] = rx + back * math.cos(yaw), ry + back * math.sin(yaw)
+        out[k, 2], out[k, 3], out[k, 4] = (yaw + math.pi) % (2 * math.pi) - math.pi, speed, steer
+    return out
+
+
+@njit(cache=True)
+def nearest_point(points, lo, hi, x, y):
+    """Index of the point of points[lo:hi] nearest (x, y) (the first of equals)."""
+    best, index = np.inf, lo
+    for i in range(lo, hi):
+        dx, dy = points[i, 0] - x, points[i, 1] - y
+        d = dx * dx + dy * dy
+        if d < best:
+            best, index = d, i
+    return index
