@@ -159,12 +159,19 @@ def disc_overlap(poses, cos, sin, offsets, others, contact, reach):
 
 
 @njit(cache=True)
+def cell_of(x, y, origin, inverse_cell, rows, cols):
+    """(row, col) of the raster cell under (x, y), clipped to the raster, as `Town.cells_of`."""
+    c = min(max(int((x - origin[0]) * inverse_cell), 0), cols - 1)
+    r = min(max(int((y - origin[1]) * inverse_cell), 0), rows - 1)
+    return r, c
+
+
+@njit(cache=True)
 def cells_clear(x, y, origin, inverse_cell, clear):
     """Whether every (x[i], y[i]) lies on a cell of the boolean raster `clear` (clipped to it)."""
     rows, cols = clear.shape
     for i in range(len(x)):
-        c = min(max(int((x[i] - origin[0]) * inverse_cell), 0), cols - 1)
-        r = min(max(int((y[i] - origin[1]) * inverse_cell), 0), rows - 1)
+        r, c = cell_of(x[i], y[i], origin, inverse_cell, rows, cols)
         if not clear[r, c]:
             return False
     return True
@@ -199,8 +206,7 @@ def body_ground(
     for k in range(len(offsets)):
         px = x + cos * offsets[k, 0] - sin * offsets[k, 1]
         py = y + sin * offsets[k, 0] + cos * offsets[k, 1]
-        c = min(max(int((px - origin[0]) * inverse_cell), 0), cols - 1)
-        r = min(max(int((py - origin[1]) * inverse_cell), 0), rows - 1)
+        r, c = cell_of(px, py, origin, inverse_cell, rows, cols)
         ground = cls[r, c]
         if is_road[ground] and float(lane_dir[r, c, 0]) * cos + float(lane_dir[r, c, 1]) * sin < -0.3:
             against += 1
@@ -270,8 +276,7 @@ def on_road_ahead(walkers, x, y, hx, hy, ahead, reach, origin, inverse_cell, cls
         forward = rx * hx + ry * hy
         if not (forward > 0 and forward <= ahead and abs(rx * hy - ry * hx) <= reach):
             continue
-        c = min(max(int((walkers[j, 0] - origin[0]) * inverse_cell), 0), cols - 1)
-        r = min(max(int((walkers[j, 1] - origin[1]) * inverse_cell), 0), rows - 1)
+        r, c = cell_of(walkers[j, 0], walkers[j, 1], origin, inverse_cell, rows, cols)
         if on_road[cls[r, c]]:
             found[count] = j
             count += 1

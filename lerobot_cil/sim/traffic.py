@@ -23,6 +23,7 @@ CAR = VehicleParams()
 YIELDING_SHARE = 0.5
 LOOK_AHEAD = CAR.length / 2 + np.arange(12) * 1.4  # metres from the centre: the path each car checks
 PATH_CLEARANCE = 2.2  # anything this close to a car's path ahead is in its way
+_DISC_OFFSETS = disc_offsets(CAR)  # along the heading, as the ego car's
 STOP_MARGIN = 0.3  # metres a car keeps to what blocks it, whatever its speed
 
 
@@ -114,7 +115,7 @@ class Traffic:
         """(cars, 3, 2) disc centres of every car's body, as for the ego car."""
         if self._circles is None:
             position, heading = self.poses()
-            self._circles = position[:, None] + disc_offsets(CAR)[None, :, None] * heading[:, None]
+            self._circles = position[:, None] + _DISC_OFFSETS[None, :, None] * heading[:, None]
         return self._circles
 
     # --- intersections: one vehicle at a time, granted on request -----------------------------
