@@ -142,3 +142,24 @@ def test_set_weather_relights_the_town(renderers):
     assert np.array_equal(r.render(x, y, yaw)["center"], lit)  # from the albedo, not the last light
     road = slice(50, None)  # rows below the horizon: ground, walls, no sky
     assert darker[road].mean() < 0.8 * lit[road].mean()
+
+
+@pytest.mark.parametrize("fog_density", [0.0, 0.02, 0.08])
+def test_read_back_is_panda3ds_rgb_flipped_and_hazed(renderers, fog_density):
+    """The compiled read-back gives Panda3D's own RGB conversion of the buffer, top row first,
+    with the integer haze (in * keep + add) >> 8 of uint16 numpy arithmetic."""
+    r = renderers["town1"]
+    base = weather("foggy_morning")
+    r.set_weather(dataclasses.replace(base, fog_density=fog_density))
+    frames = r.render(*pose(r.town))
+    image = np.concatenate([frames[c] for c in r.cameras])
+    rgb = np.frombuffer(r._tex.get_ram_image_as("RGB"), dtype=np.uint8).reshape(-1, 200, 3)[::-1]
+    if fog_density == 0.0:
+        assert r._haze is None
+        expected = rgb
+    else:
+        keep, add = r._haze.keep[:, None, None], r._haze.add[:, None, :]
+        assert (255 * keep.astype(np.int64) + add).max() < 2**16  # uint16 arithmetic does not wrap
+        expected = ((rgb * keep + add) >> 8).astype(np.uint8)
+        assert not np.array_equal(expected, rgb)
+    assert np.array_equal(image, expected)

@@ -317,3 +317,29 @@ def nearest_point(points, lo, hi, x, y):
         if d < best:
             best, index = d, i
     return index
+
+
+@njit(cache=True)
+def camera_frames(bgra, keep, add, hazy):
+    """The renderer's read-back buffer (rows bottom first, BGRA) as RGB rows top first, in one
+    pass; with `hazy`, each value v of channel c in output row r becomes (v * keep[r] + add[r, c])
+    >> 8, the integer haze of `render._Haze` (no overflow: 255 * keep + add < 2^16)."""
+    rows, width = bgra.shape[0], bgra.shape[1]
+    out = np.empty((rows, width, 3), dtype=np.uint8)
+    for r in range(rows):
+        src, dst = bgra[rows - 1 - r], out[r]
+        if not hazy:
+            for x in range(width):
+                dst[x, 0], dst[x, 1], dst[x, 2] = src[x, 2], src[x, 1], src[x, 0]
+            continue
+        k, red, green, blue = (
+            np.uint32(keep[r]),
+            np.uint32(add[r, 0]),
+            np.uint32(add[r, 1]),
+            np.uint32(add[r, 2]),
+        )
+        for x in range(width):
+            dst[x, 0] = (np.uint32(src[x, 2]) * k + red) >> 8
+            dst[x, 1] = (np.uint32(src[x, 1]) * k + green) >> 8
+            dst[x, 2] = (np.uint32(src[x, 0]) * k + blue) >> 8
+    return out

@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from lerobot_cil.contract import CAMERA_NAMES
+from lerobot_cil.sim import kernels
 from lerobot_cil.sim.town import (
     CELL,
     HEDGE_HEIGHT,
@@ -539,9 +540,7 @@ class TownRenderer:
         for mesh in self._baked:
             mesh.relight(ambient, sun, to_sun, (wet, wet, wet * 1.05) if mesh is self._ground else (1, 1, 1))
         weights = _haze_weights(weather.fog_density, self._rows)
-        self._haze = (
-            None if weights is None else _Haze(weights, weather.fog, len(self.cameras), self.image_size[1])
-        )
+        self._haze = None if weights is None else _Haze(weights, weather.fog, len(self.cameras))
         for region in self._regions:
             region.set_clear_color((*weather.sky, 1))
 
@@ -589,10 +588,11 @@ class TownRenderer:
         self._engine.render_frame()
         self._buffer.set_active(False)
         height, width = self.image_size
-        raw = np.frombuffer(self._tex.get_ram_image_as("RGB"), dtype=np.uint8)
-        rows = raw.reshape(-1, width * 3)[::-1]  # the texture's first row is the bottom one
-        image = rows.copy() if self._haze is None else self._haze.apply(rows)
-        image = image.reshape(-1, width, 3)
+        # The texture's first row is the bottom one, its pixels BGRA: flipped, reordered and hazed in
+        # one pass (numpy took four, and Panda3D's conversion to RGB one more).
+        bgra = np.frombuffer(self._tex.get_ram_image(), dtype=np.uint8).reshape(-1, width, 4)
+        haze = self._haze or _NO_HAZE
+        image = kernels.camera_frames(bgra, haze.keep, haze.add, self._haze is not None)
         return {name: image[i * height : (i + 1) * height] for i, name in enumerate(self.cameras)}
 
     def close(self) -> None:
@@ -647,22 +647,21 @@ def _show_first(nodes: list, shown: int, wanted: int) -> int:
 class _Haze:
     """The screen-space haze of one weather for the stacked camera rows: out = in * keep + add.
 
-    In 16-bit integers, the weights in 1/256ths (at most one level from float arithmetic, 30 % faster
-    than float32), over whole image rows (all cameras at once, channels interleaved) so that numpy's
-    inner loops are long: (255 * keep + add) stays below 2^16."""
+    In integers, the weights in 1/256ths (at most one level from float arithmetic): `keep` per
+    row of the stacked cameras, `add` per row and channel; `kernels.camera_frames` applies them
+    while reading the frame back."""
 
-    def __init__(self, weights: np.ndarray, fog, cameras: int, width: int):
-        weights = np.tile(weights, cameras)[:, None]
-        self._keep = np.round((1.0 - weights) * 256.0).astype(np.uint16)
-        fog_rows = np.tile(np.asarray(fog, dtype=np.float32) * 255.0, width)[None] * weights
-        self._add = np.round(fog_rows * 256.0).astype(np.uint16)
-        self._sums = np.empty(self._add.shape, dtype=np.uint16)
+    def __init__(self, weights: np.ndarray | None, fog, cameras: int):
+        if weights is None:  # no haze: the read-back ignores these
+            self.keep, self.add = np.zeros(1, dtype=np.uint16), np.zeros((1, 3), dtype=np.uint16)
+            return
+        weights = np.tile(weights, cameras)
+        self.keep = np.round((1.0 - weights) * 256.0).astype(np.uint16)
+        fog_rows = (np.asarray(fog, dtype=np.float32) * 255.0)[None] * weights[:, None]
+        self.add = np.round(fog_rows * 256.0).astype(np.uint16)
 
-    def apply(self, rows: np.ndarray) -> np.ndarray:
-        np.multiply(rows, self._keep, out=self._sums)
-        np.add(self._sums, self._add, out=self._sums)
-        np.right_shift(self._sums, 8, out=self._sums)
-        return self._sums.astype(np.uint8)
+
+_NO_HAZE = _Haze(None, None, 0)
 
 
 def _haze_weights(density: float, rows: np.ndarray) -> np.ndarray | None:
