@@ -1,12 +1,15 @@
 """The compiled inner loops of the simulator step (`lerobot_cil.sim.kernels`) against plain
 formulations of the same quantities, and a seed that drives exactly as it did before them."""
 
+import math
+
 import numpy as np
 import pytest
 
 from lerobot_cil.sim import kernels
 from lerobot_cil.sim.agents import ExpertAgent
 from lerobot_cil.sim.collisions import BodyCollider
+from lerobot_cil.sim.expert import Expert
 from lerobot_cil.sim.tasks import random_route
 from lerobot_cil.sim.town import make_town
 from lerobot_cil.sim.traffic import LOOK_AHEAD, PATH_CLEARANCE, Traffic, _lane_network
@@ -102,6 +105,113 @@ def test_the_nearest_point_is_the_first_of_the_closest_in_the_window():
     assert kernels.nearest_point(points, 0, 5, 1.1, 0.3) == 1
     assert kernels.nearest_point(points, 2, 5, 1.1, 0.3) == 3  # only within [lo, hi)
     assert kernels.nearest_point(points, 0, 5, 9.0, 0.0) == 4
+
+
+def _path_at_in_numpy(path, s):
+    """`Path.at` as it was written in numpy before its compiled loop."""
+    s = min(max(float(s), 0.0), path.length)
+    i = min(max(int(path.s.searchsorted(s)) - 1, 0), len(path.s) - 2)
+    w = (s - path.s[i]) / max(path.s[i + 1] - path.s[i], 1e-9)
+    p, t = path.points, path.tangents
+    return p[i] + (p[i + 1] - p[i]) * w, t[i] + (t[i + 1] - t[i]) * w
+
+
+def test_path_lookups_are_the_numpy_interpolation_and_clamp_at_the_ends(town):
+    rng = np.random.default_rng(2)
+    for path in _pieces(town)[::7]:
+        for s in [-3.0, 0.0, path.length, path.length + 5.0, *rng.uniform(0, path.length, 20)]:
+            (p, t), (p0, t0) = path.at(s), _path_at_in_numpy(path, s)
+            assert np.array_equal(p, p0) and np.array_equal(t, t0)
+
+
+def test_walkers_stand_beside_their_path_and_the_fleet_lists_every_vehicle(town):
+    sim = Simulation(town, random_route(town, np.random.default_rng(1), min_length=150.0), 12, 5, 30)
+    for _ in range(40):
+        sim.step(0.1, 0.6)
+    walkers = sim.walkers
+    walkers._positions = None
+    here = walkers.positions()
+    centre, tangent = walkers.paths.pose(walkers.edge, walkers.s)
+    normal = np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
+    assert np.array_equal(here, centre + normal * walkers.lateral[:, None])
+    assert np.array_equal(walkers._centre, centre) and np.array_equal(walkers._normal, normal)
+    traffic, ego = sim.traffic, sim.ego.state
+    cars, headings = traffic.poses()
+    offsets = sim.collider.discs
+    circles = traffic.circles()
+    assert np.array_equal(circles, cars[:, None] + offsets[None, :, None] * headings[:, None])
+    discs = sim.collider.discs_of(ego.position, ego.heading)
+    assert np.array_equal(discs, sim.collider.disc_centres(np.array([[ego.x, ego.y, ego.yaw]]))[0])
+    out = kernels.fleet(cars, headings, traffic.speed, circles, ego.position, ego.heading, ego.speed, discs)
+    speeds = np.concatenate([traffic.speed, [ego.speed]])
+    expected = (
+        np.concatenate([cars, ego.position[None]]),
+        np.concatenate([headings, ego.heading[None]]),
+        speeds,
+        np.concatenate([circles.reshape(-1, 2), discs]),
+        np.repeat(speeds, 3),
+    )
+    assert all(np.array_equal(a, b) for a, b in zip(out, expected, strict=True))
+
+
+def test_the_first_deeper_candidate_is_numpys_first_over_the_margin():
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        n = int(rng.integers(2, 9))
+        static = rng.integers(0, 2, n).astype(float) * rng.integers(0, 2)
+        vehicle, pedestrian = rng.uniform(0, 0.2, n) * rng.integers(0, 2), rng.uniform(0, 0.2, n)
+        pedestrian[1:] = np.where(rng.random(n - 1) < 0.5, pedestrian[0], pedestrian[1:])  # ties
+        depth = static * 0.2 + vehicle + pedestrian
+        deeper = depth[1:] > depth[0] + 1e-9
+        expected = int(np.argmax(deeper)) if deeper.any() else -1
+        assert kernels.first_deeper(static, vehicle, pedestrian, 0.2) == expected
+    zero, grazing = np.zeros(3), np.array([0.0, 1e-9, 2e-9])  # exactly at the margin is not deeper
+    assert kernels.first_deeper(zero, zero, grazing, 0.2) == 1
+
+
+def _expert_speed_in_numpy(expert, s, obstacles, walkers):
+    """The curve and path-ahead part of `Expert.target_speed` as it was in numpy."""
+    p, path = expert.params, expert.route.path
+    i0, i1 = path.s.searchsorted(s, side="left"), path.s.searchsorted(s + 30.0, side="right")
+    target = (
+        math.sqrt(max(0.0, float(expert._braking[i0:i1].min()) - 2 * p.comfort_brake * s))
+        if i1 > i0
+        else p.cruise
+    )
+    f0, f1 = path.s.searchsorted(s + 2.25, side="right"), path.s.searchsorted(s + 27.0, side="left")
+    pts, here = path.points[f0:f1], path.points[min(i0, len(path.s) - 1)]
+    for points, margin in ((obstacles, 2.4), (walkers, 2.6)):
+        if not len(points) or not len(pts):
+            continue
+        near = points[np.abs(points - here).max(axis=1) < 30.0]
+        hit = (((pts[:, None] - near[None]) ** 2).sum(axis=-1) < margin**2).any(axis=1) if len(near) else []
+        if np.any(hit):
+            gap = float(path.s[f0 + int(np.argmax(hit))]) - s - 4.5
+            target = min(target, max(0.0, np.sqrt(max(0.0, 2 * 3.0 * (gap - p.stop_gap)))))
+    return target
+
+
+def test_the_experts_target_speed_is_the_numpy_rule(town):
+    route = random_route(town, np.random.default_rng(4), min_length=200.0)
+    expert = Expert(route)
+    rng = np.random.default_rng(5)
+    checked = slowed = 0
+    for s in rng.uniform(0.0, route.length, 300):
+        ahead = route.path.points[
+            min(route.path.s.searchsorted(s + rng.uniform(0, 30)), len(route.path.s) - 1)
+        ]
+        # Something on the path just ahead of the front bumper or beside the car, and scattered.
+        at = route.path.s.searchsorted(s + rng.uniform(0.0, 4.0, 2)).clip(0, len(route.path.s) - 1)
+        obstacles = np.concatenate(
+            [route.path.points[at], ahead + rng.normal(0.0, 2.0, size=(int(rng.integers(0, 4)), 2))]
+        )
+        walkers = np.concatenate([ahead + rng.normal(0.0, 3.0, (2, 2)), rng.uniform(-50, 300, (5, 2))])
+        got = expert.target_speed(float(s), obstacles, frozenset(), walkers)
+        want = _expert_speed_in_numpy(expert, float(s), obstacles, walkers)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        checked += 1
+        slowed += want < min(expert.params.cruise, expert.curve_speed.min()) - 0.5
+    assert checked == 300 and slowed > 20  # the obstacles did slow it down, often
 
 
 # Checkpoints of two episodes as the simulator drove them before its loops were compiled (commit

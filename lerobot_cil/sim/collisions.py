@@ -85,6 +85,10 @@ class BodyCollider:
         heading = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=-1)
         return poses[:, None, :2] + self.discs[None, :, None] * heading[:, None, :]
 
+    def discs_of(self, position: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """(3, 2) `disc_centres` of one pose given as its position and unit heading (fewer calls)."""
+        return position + self.discs[:, None] * heading
+
     def _static(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Body samples on obstacle cells and whether any sample is off the map, per pose."""
         town = self.town
@@ -114,25 +118,26 @@ class BodyCollider:
         return Penetration(static, vehicle, pedestrian, off_map)
 
     def resolve(
-        self, current: VehicleState, candidates: list[VehicleState], cars: np.ndarray, walkers: np.ndarray
+        self, current: VehicleState, candidates: np.ndarray, cars: np.ndarray, walkers: np.ndarray
     ) -> tuple[VehicleState, dict[str, bool], bool]:
         """The state the car ends in (the last candidate before one that would deepen a contact,
-        stopped), which categories blocked it, and whether it left the map."""
-        poses = np.array([(s.x, s.y, s.yaw) for s in (current, *candidates)])
+        stopped), which categories blocked it, and whether it left the map. `candidates`: (n, 5)
+        rows of (x, y, yaw, speed, steer) after each substep (`Vehicle.substep_rows`)."""
+        poses = np.empty((len(candidates) + 1, 3))
+        poses[0] = current.x, current.y, current.yaw
+        poses[1:] = candidates[:, :3]
         pen = self.penetration(poses, cars, walkers)
-        depth = pen.depth()
-        deeper = depth[1:] > depth[0] + 1e-9
+        k = kernels.first_deeper(pen.static, pen.vehicle, pen.pedestrian, CELL)  # the one that pushes in
         blocked = dict.fromkeys(CATEGORIES, False)
-        if not deeper.any():
-            end = candidates[-1]
+        if k < 0:
+            end = VehicleState(*candidates[-1].tolist())
             off_map = bool(pen.off_map[-1])
         else:
-            k = int(np.argmax(deeper))  # first candidate that pushes into something
             for name in CATEGORIES:
                 blocked[name] = bool(getattr(pen, name)[k + 1] > getattr(pen, name)[0] + 1e-9)
-            stop = candidates[k - 1] if k > 0 else current
+            x, y, yaw = candidates[k - 1, :3].tolist() if k > 0 else (current.x, current.y, current.yaw)
             # Stopped where it was; the wheels still turn as steered (they do at a standstill).
-            end = VehicleState(stop.x, stop.y, stop.yaw, 0.0, candidates[-1].steer)
+            end = VehicleState(x, y, yaw, 0.0, float(candidates[-1, 4]))
             off_map = bool(pen.off_map[k])
         if any(blocked.values()) or any(self.contacts.touching.values()):
             self._update_contacts(end, blocked, cars, walkers)

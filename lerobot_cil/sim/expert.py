@@ -23,6 +23,13 @@ class ExpertParams:
     stop_gap: float = 3.0  # metres kept to a vehicle ahead
 
 
+def _points(points: np.ndarray | None) -> np.ndarray:
+    return _NONE if points is None else np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+
+
+_NONE = np.zeros((0, 2))
+
+
 class Expert:
     def __init__(self, route: Route, params: ExpertParams | None = None):
         self.route = route
@@ -50,28 +57,14 @@ class Expert:
         self, s: float, obstacles: np.ndarray, busy_nodes=frozenset(), walkers: np.ndarray | None = None
     ) -> float:
         p, path = self.params, self.route.path
-        i0, i1 = path.s.searchsorted(s, side="left"), path.s.searchsorted(s + 30.0, side="right")
-        # Slow down in time for curves ahead.
-        if i1 > i0:
-            target = math.sqrt(max(0.0, float(self._braking[i0:i1].min()) - 2 * p.comfort_brake * s))
-        else:
-            target = p.cruise
-        # Vehicles on the path ahead and walkers on the road near it; only what is ahead of the
-        # front bumper counts (something beside the car is passing, and waiting for it would
-        # deadlock). Walkers on the sidewalk are 3 m from the lane centre, outside the margin.
-        f0, f1 = path.s.searchsorted(s + 2.25, side="right"), path.s.searchsorted(s + 27.0, side="left")
-        pts = path.points[f0:f1]
-        here = path.points[min(i0, len(path.s) - 1)]
-        for points, margin in ((obstacles, 2.4), (walkers, 2.6)):
-            if points is None or not len(points) or not len(pts):
-                continue
-            # Only what is within 30 m of the car can be on its next 27 m.
-            first = kernels.blocked_along(
-                pts, here, np.ascontiguousarray(points, dtype=np.float64), margin**2, 30.0
-            )
-            if first >= 0:
-                gap = float(path.s[f0 + first]) - s - 4.5
-                target = min(target, max(0.0, np.sqrt(max(0.0, 2 * 3.0 * (gap - p.stop_gap)))))
+        # Slow down in time for curves ahead; keep behind vehicles on the path ahead (within 2.4 m
+        # of it) and walkers on the road near it (2.6 m). Only what is ahead of the front bumper
+        # (2.25 m) counts: something beside the car is passing, and waiting for it would deadlock.
+        # Walkers on the sidewalk are 3 m from the lane centre, outside the margin.
+        target = kernels.expert_speed(
+            path.s, path.points, self._braking, float(s), _points(obstacles), _points(walkers), p.cruise,
+            p.comfort_brake, p.stop_gap, 2.4**2, 2.6**2,
+        )  # fmt: skip
         # Wait before an intersection another car is crossing.
         junction = self.next_intersection(s)
         if junction is not None and junction[0] in busy_nodes and s < junction[1] - 0.5:

@@ -43,6 +43,65 @@ def path_poses(key, seg_s, points, delta, span, direction, length, last_segment,
 
 
 @njit(cache=True)
+def path_at(s_points, points, tangents, s):
+    """(x, y, tx, ty): `Path.at` of one polyline, position and unit tangent at `s` (clamped)."""
+    s = min(max(s, 0.0), s_points[-1])
+    i = min(max(np.searchsorted(s_points, s) - 1, 0), len(s_points) - 2)
+    w = (s - s_points[i]) / max(s_points[i + 1] - s_points[i], 1e-9)
+    x = points[i, 0] + (points[i + 1, 0] - points[i, 0]) * w
+    y = points[i, 1] + (points[i + 1, 1] - points[i, 1]) * w
+    tx = tangents[i, 0] + (tangents[i + 1, 0] - tangents[i, 0]) * w
+    ty = tangents[i, 1] + (tangents[i + 1, 1] - tangents[i, 1]) * w
+    return x, y, tx, ty
+
+
+@njit(cache=True)
+def beside_paths(key, seg_s, points, delta, span, direction, length, last_segment, pieces, s, lateral):
+    """Positions (n, 2) `lateral` metres right of packed `pieces` at `s`, with the path's point
+    (n, 2) and right normal (n, 2) there (the walkers on their sidewalks)."""
+    n = len(pieces)
+    position, centre, normal = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+    for k in range(n):
+        x, y, dx, dy = path_pose(
+            key, seg_s, points, delta, span, direction, length, last_segment, pieces[k], s[k]
+        )
+        centre[k, 0], centre[k, 1], normal[k, 0], normal[k, 1] = x, y, dy, -dx
+        position[k, 0], position[k, 1] = x + dy * lateral[k], y + (-dx) * lateral[k]
+    return position, centre, normal
+
+
+@njit(cache=True)
+def fleet(cars, headings, speeds, circles, ego, ego_heading, ego_speed, ego_discs):
+    """Every vehicle, the ego car last: centres, unit headings, speeds, body disc centres and
+    each disc's vehicle's speed (what the walkers look at)."""
+    n, k = len(cars), circles.shape[1]
+    centres, units, all_speeds = np.empty((n + 1, 2)), np.empty((n + 1, 2)), np.empty(n + 1)
+    discs, disc_speeds = np.empty(((n + 1) * k, 2)), np.empty((n + 1) * k)
+    for i in range(n + 1):
+        if i < n:
+            centres[i], units[i], all_speeds[i] = cars[i], headings[i], speeds[i]
+            discs[i * k : (i + 1) * k] = circles[i]
+        else:
+            centres[i], units[i], all_speeds[i] = ego, ego_heading, ego_speed
+            discs[i * k : (i + 1) * k] = ego_discs
+        disc_speeds[i * k : (i + 1) * k] = all_speeds[i]
+    return centres, units, all_speeds, discs, disc_speeds
+
+
+@njit(cache=True)
+def disc_centres(position, heading, offsets):
+    """(n, k, 2) centres of the discs at `offsets` (k,) along each unit heading (n, 2) from each
+    position (n, 2)."""
+    n, k = len(position), len(offsets)
+    out = np.empty((n, k, 2))
+    for i in range(n):
+        for j in range(k):
+            out[i, j, 0] = position[i, 0] + offsets[j] * heading[i, 0]
+            out[i, j, 1] = position[i, 1] + offsets[j] * heading[i, 1]
+    return out
+
+
+@njit(cache=True)
 def traffic_gaps(
     key, seg_s, points, delta, span, direction, length, last_segment,
     piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length,
@@ -126,10 +185,17 @@ def walkers_cross(
 
 
 @njit(cache=True)
-def walkers_walk(s, direction, speed, walking, dt, low, high):
-    """The walkers on the sidewalk step along it, turning back before the junctions (in place)."""
+def walkers_starting(crossing, arrived, draws, chance):
+    """Walkers on the sidewalk (not crossing, not just arrived) whose draw decides to cross."""
+    return np.flatnonzero(~crossing & ~arrived & (draws < chance))
+
+
+@njit(cache=True)
+def walkers_walk(s, direction, speed, crossing, arrived, dt, low, high):
+    """The walkers on the sidewalk (not crossing, not just arrived) step along it, turning back
+    before the junctions (in place)."""
     for k in range(len(s)):
-        if walking[k]:
+        if not (crossing[k] or arrived[k]):
             s[k] = s[k] + direction[k] * speed[k] * dt
             if s[k] < low or s[k] > high[k]:
                 direction[k] = -direction[k]
@@ -156,6 +222,17 @@ def disc_overlap(poses, cos, sin, offsets, others, contact, reach):
                 dy = poses[q, 1] + offsets[d] * sin[q] - oy
                 total[q] += max(0.0, contact - np.sqrt(dx * dx + dy * dy))
     return total
+
+
+@njit(cache=True)
+def first_deeper(static, vehicle, pedestrian, cell):
+    """Index of the first candidate pose (poses 1...) whose contact depth `static * cell + vehicle
+    + pedestrian` exceeds the current pose's (pose 0) by more than 1e-9, minus one; -1 for none."""
+    now = static[0] * cell + vehicle[0] + pedestrian[0] + 1e-9
+    for k in range(1, len(vehicle)):
+        if static[k] * cell + vehicle[k] + pedestrian[k] > now:
+            return k - 1
+    return -1
 
 
 @njit(cache=True)
@@ -192,6 +269,36 @@ def blocked_along(path_points, here, others, margin2, window):
                 first = k
                 break
     return first if first < len(path_points) else -1
+
+
+@njit(cache=True)
+def expert_speed(
+    path_s, points, braking, s, obstacles, walkers, cruise, comfort_brake, stop_gap, obstacle_margin2,
+    walker_margin2,
+):  # fmt: skip
+    """The expert's target speed at arc length `s` for the curves and for what is on its path
+    ahead (see `Expert.target_speed`; the intersections are its caller's)."""
+    i0, i1 = np.searchsorted(path_s, s, side="left"), np.searchsorted(path_s, s + 30.0, side="right")
+    if i1 > i0:
+        lowest = braking[i0]
+        for i in range(i0 + 1, i1):
+            lowest = min(lowest, braking[i])
+        target = math.sqrt(max(0.0, lowest - 2 * comfort_brake * s))
+    else:
+        target = cruise
+    f0, f1 = np.searchsorted(path_s, s + 2.25, side="right"), np.searchsorted(path_s, s + 27.0, side="left")
+    if f1 <= f0:
+        return target
+    here = points[min(i0, len(path_s) - 1)]
+    for which in range(2):
+        others, margin2 = (obstacles, obstacle_margin2) if which == 0 else (walkers, walker_margin2)
+        if not len(others):
+            continue
+        first = blocked_along(points[f0:f1], here, others, margin2, 30.0)  # within 30 m of the car
+        if first >= 0:
+            gap = path_s[f0 + first] - s - 4.5
+            target = min(target, max(0.0, math.sqrt(max(0.0, 2 * 3.0 * (gap - stop_gap)))))
+    return target
 
 
 @njit(cache=True)

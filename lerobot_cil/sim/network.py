@@ -38,6 +38,9 @@ class PackedPaths:
     def pose(self, piece: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (..., 2) and unit directions (..., 2) at arc length `s` (clamped to the
         piece) along `piece`, arrays of the same shape."""
+        fast = type(piece) is np.ndarray and type(s) is np.ndarray and piece.shape == s.shape
+        if fast and piece.ndim == 1 and piece.dtype == np.int64 and s.dtype == np.float64:
+            return kernels.path_poses(*self.arrays, piece, s)  # the agents' own arrays, every step
         piece, s = np.asarray(piece, dtype=np.int64), np.asarray(s, dtype=np.float64)
         if s.shape != piece.shape:
             s = np.broadcast_to(s, piece.shape)

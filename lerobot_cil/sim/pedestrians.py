@@ -78,9 +78,9 @@ class Pedestrians:
     def positions(self) -> np.ndarray:
         """(n, 2) positions of every walker; computed once per step."""
         if self._positions is None:
-            centre, tangent = self.paths.pose(self.edge, self.s)
-            self._centre, self._normal = centre, right_normal(tangent)
-            self._positions = centre + self._normal * self.lateral[:, None]
+            self._positions, self._centre, self._normal = kernels.beside_paths(
+                *self.paths.arrays, self.edge, self.s, self.lateral
+            )
         return self._positions
 
     def _may_cross(self, k: int, vehicles: np.ndarray, headings: np.ndarray, speeds: np.ndarray) -> bool:
@@ -128,11 +128,11 @@ class Pedestrians:
         )
         # The others walk along the sidewalk, turning back before the junctions, and now and then
         # decide to cross.
-        walking = ~self.crossing & ~arrived
-        start = walking & (self.rng.random(len(self)) < CROSS_RATE * dt)
-        for k in np.flatnonzero(start):
+        draws = self.rng.random(len(self))
+        for k in kernels.walkers_starting(self.crossing, arrived, draws, CROSS_RATE * dt):
             if self._may_cross(int(k), vehicles, headings, speeds):
                 self.crossing[k] = True
-        walking &= ~self.crossing
-        kernels.walkers_walk(self.s, self.direction, self.speed, walking, dt, JUNCTION_CLEARANCE, self._high)
+        kernels.walkers_walk(
+            self.s, self.direction, self.speed, self.crossing, arrived, dt, JUNCTION_CLEARANCE, self._high
+        )
         self._positions = None

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from lerobot_cil.contract import FOLLOW, LEFT, RIGHT, STRAIGHT
+from lerobot_cil.sim import kernels
 
 LANE_WIDTH = 3.5
 ROAD_HALF_WIDTH = LANE_WIDTH  # two lanes
@@ -114,12 +115,8 @@ class Path:
 
     def at(self, s: float) -> tuple[np.ndarray, np.ndarray]:
         """Position and unit tangent at arc length `s` (clamped)."""
-        s = min(max(float(s), 0.0), self.length)
-        i = min(max(int(self.s.searchsorted(s)) - 1, 0), len(self.s) - 2)
-        s0, s1 = self.s[i], self.s[i + 1]
-        w = (s - s0) / max(s1 - s0, 1e-9)
-        p, t = self.points, self.tangents
-        return p[i] + (p[i + 1] - p[i]) * w, t[i] + (t[i + 1] - t[i]) * w
+        x, y, tx, ty = kernels.path_at(self.s, self.points, self.tangents, float(s))
+        return np.array([x, y]), np.array([tx, ty])
 
 
 def resample(points: np.ndarray, step: float = STEP) -> np.ndarray:

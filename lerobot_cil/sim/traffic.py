@@ -114,8 +114,7 @@ class Traffic:
     def circles(self) -> np.ndarray:
         """(cars, 3, 2) disc centres of every car's body, as for the ego car."""
         if self._circles is None:
-            position, heading = self.poses()
-            self._circles = position[:, None] + _DISC_OFFSETS[None, :, None] * heading[:, None]
+            self._circles = kernels.disc_centres(*self.poses(), _DISC_OFFSETS)
         return self._circles
 
     # --- intersections: one vehicle at a time, granted on request -----------------------------
@@ -177,14 +176,14 @@ class Traffic:
             self.on_connector, self.holding, self.next_junction, gaps,
         )  # fmt: skip
         # Before an intersection: ask for it once close and nothing is in between; wait until granted.
-        for k in np.flatnonzero(asks):
+        for k in asks.nonzero()[0]:
             self.holding[k] = self.request(int(self.next_junction[k]), int(k), bool(self.yields[k]))
         # Solid: never further than what is in the way, whatever the speed.
         kernels.traffic_move(
             target, remaining, approaching, self.holding, self.speed, self.s, gaps, dt, STOP_MARGIN
         )
         length = self.paths.length[self.piece]
-        for k in np.flatnonzero(self.s > length):
+        for k in (self.s > length).nonzero()[0]:
             self._next_piece(int(k))
         self._poses = self._circles = None
 

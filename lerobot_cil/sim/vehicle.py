@@ -57,9 +57,13 @@ class Vehicle:
         self.state = self.substeps(steering, throttle, dt)[-1]
 
     def substeps(self, steering: float, throttle: float, dt: float) -> list[VehicleState]:
-        """The states after each integration substep of `dt` seconds, without moving the car: the
-        world checks them for collisions before committing one. Substeps are short enough that
-        no part of the body moves more than `MAX_SUBSTEP_M` in one (no tunnelling through poles)."""
+        """The states after each integration substep of `dt` seconds, without moving the car."""
+        return [VehicleState(*row) for row in self.substep_rows(steering, throttle, dt).tolist()]
+
+    def substep_rows(self, steering: float, throttle: float, dt: float) -> np.ndarray:
+        """`substeps` as (n, 5) rows of (x, y, yaw, speed, steer): the world checks them for
+        collisions before committing one. Substeps are short enough that no part of the body
+        moves more than `MAX_SUBSTEP_M` in one (no tunnelling through poles)."""
         p, s = self.params, self.state
         if not (math.isfinite(steering) and math.isfinite(throttle)):
             raise ValueError(f"controls must be finite, got steering={steering}, throttle={throttle}")
@@ -68,11 +72,10 @@ class Vehicle:
         fastest = min(p.max_speed, s.speed + p.max_accel * dt)
         n = max(p.substeps, math.ceil(fastest * dt / MAX_SUBSTEP_M))
         accel = throttle * (p.max_accel if throttle > 0 else p.max_brake)
-        states = kernels.bicycle_substeps(
+        return kernels.bicycle_substeps(
             s.x, s.y, s.yaw, s.speed, s.steer, target, accel, n, dt / n, p.wheelbase, p.max_steer_rate,
             p.rolling, p.drag, p.max_speed,
         )  # fmt: skip
-        return [VehicleState(*row) for row in states.tolist()]
 
     def footprint(self) -> np.ndarray:
         """The four corners and the centre of the body, (5, 2)."""

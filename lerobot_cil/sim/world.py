@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lerobot_cil.contract import COMMAND_COLUMN, HEADING_COLUMN, SPEED_COLUMN
+from lerobot_cil.sim import kernels
 from lerobot_cil.sim.collisions import BodyCollider
 from lerobot_cil.sim.episode_log import EpisodeLog
 from lerobot_cil.sim.infractions import InfractionCounter, Infractions, check
@@ -219,35 +220,40 @@ class Simulation:
     # --- the step --------------------------------------------------------------------------------
 
     def step(self, steering: float, throttle: float) -> StepResult:
-        ego = self.ego
-        before = ego.state.position
+        ego, start = self.ego, self.ego.state
+        before, heading = start.position, start.heading
         self._claim_intersections()
-        discs = self.collider.disc_centres(np.array([[ego.state.x, ego.state.y, ego.state.yaw]]))[0]
-        ahead = before + ego.state.heading * min(3.0, ego.state.speed)  # where the ego car is about to be
+        discs = self.collider.discs_of(before, heading)
+        ahead = before + heading * min(3.0, start.speed)  # where the ego car is about to be
         self.traffic.step(self.dt, discs, ahead, self.walkers.positions())
         cars, headings = self.traffic.poses()
-        speeds = np.concatenate([self.traffic.speed, [ego.state.speed]])
         self.walkers.step(
             self.dt,
-            np.concatenate([cars, before[None]]),
-            np.concatenate([headings, ego.state.heading[None]]),
-            speeds,
-            np.concatenate([self.traffic.circles().reshape(-1, 2), discs]),
-            np.repeat(speeds, 3),
+            *kernels.fleet(
+                cars,
+                headings,
+                self.traffic.speed,
+                self.traffic.circles(),
+                before,
+                heading,
+                start.speed,
+                discs,
+            ),
         )
-        candidates = ego.substeps(steering, throttle, self.dt)
+        candidates = ego.substep_rows(steering, throttle, self.dt)
         ego.state, _, off_map = self.collider.resolve(
             ego.state, candidates, self.traffic.circles(), self.walkers.positions()
         )
-        position = ego.state.position
+        position = ego.state.position  # a new array
+        x, y = ego.state.x, ego.state.y
         self.progress.update(position)
-        on_route = self.route.path.points[self.progress.index]
-        if math.hypot(position[0] - on_route[0], position[1] - on_route[1]) > REPLAN_DISTANCE:
+        route_x, route_y = self.route.path.points[self.progress.index].tolist()
+        if math.hypot(x - route_x, y - route_y) > REPLAN_DISTANCE:
             self._replan()
         self.time += self.dt
-        moved = math.hypot(position[0] - before[0], position[1] - before[1])
+        moved = math.hypot(x - start.x, y - start.y)
         self.distance += moved
-        self.trajectory.append(position.copy())
+        self.trajectory.append(position)
         infractions = check(self.town, ego, self.collider.contacts.touching)
         onsets = self.counter.update(infractions)
         self.log.update(position, ego.state.heading, self.command, self.walkers.positions())
