@@ -169,6 +169,21 @@ def test_the_first_deeper_candidate_is_numpys_first_over_the_margin():
     assert kernels.first_deeper(zero, zero, grazing, 0.2) == 1
 
 
+def test_clear_between_is_numpys_nearest_distance_over_the_stretch(town):
+    path = random_route(town, np.random.default_rng(6), min_length=150.0).path
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        i0, i1 = np.sort(rng.integers(len(path.s), size=2))
+        s0, s1 = path.s[i0], path.s[i1]  # the ends exactly on path points: (s0, s1] is open at s0
+        others = path.points[[i0, *rng.integers(len(path.points), size=3)]] + rng.normal(0.0, 2.0, (4, 2))
+        between = path.points[(path.s > s0) & (path.s <= s1)]
+        expected = not len(between) or bool(
+            np.linalg.norm(others[:, None] - between[None], axis=-1).min() > 2.4
+        )
+        assert kernels.clear_between(path.s, path.points, s0, s1, others, 2.4) == expected
+    assert kernels.clear_between(path.s, path.points, 0.0, path.length, np.zeros((0, 2)), 2.4)
+
+
 def _expert_speed_in_numpy(expert, s, obstacles, walkers):
     """The curve and path-ahead part of `Expert.target_speed` as it was in numpy."""
     p, path = expert.params, expert.route.path

@@ -225,6 +225,19 @@ def disc_overlap(poses, cos, sin, offsets, others, contact, reach):
 
 
 @njit(cache=True)
+def clear_between(path_s, points, s_from, s_to, others, clearance):
+    """Whether every one of `others` (m, 2) is farther than `clearance` from every point of the
+    path with arc length in (s_from, s_to]."""
+    for i in range(len(path_s)):
+        if path_s[i] > s_from and path_s[i] <= s_to:
+            for j in range(len(others)):
+                dx, dy = others[j, 0] - points[i, 0], others[j, 1] - points[i, 1]
+                if not math.sqrt(dx * dx + dy * dy) > clearance:
+                    return False
+    return True
+
+
+@njit(cache=True)
 def first_deeper(static, vehicle, pedestrian, cell):
     """Index of the first candidate pose (poses 1...) whose contact depth `static * cell + vehicle
     + pedestrian` exceeds the current pose's (pose 0) by more than 1e-9, minus one; -1 for none."""

@@ -181,12 +181,10 @@ class Simulation:
             break
 
     def _clear_until(self, s_end: float) -> bool:
-        path, s = self.route.path, self.progress.s
-        between = path.points[(path.s > s + 2.0) & (path.s <= s_end)]
-        centres = self.other_centres()
-        if not len(between) or not len(centres):
-            return True
-        return bool(np.linalg.norm(centres[:, None] - between[None], axis=-1).min() > 2.4)
+        path = self.route.path
+        return kernels.clear_between(
+            path.s, path.points, self.progress.s + 2.0, s_end, self.other_centres(), 2.4
+        )
 
     def busy_nodes(self) -> set[int]:
         """Intersections the ego car must wait before: held by other cars, and the next one on
