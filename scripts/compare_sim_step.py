@@ -14,7 +14,8 @@ cameras, 400 renders, 500 whole steps.
 
 `--in_one_process` loads every tree into this one process instead, each as a renamed copy of its
 package (`lerobot_cil_<n>`, in a temporary folder), and alternates them in short blocks (300
-steps without cameras, 150 renders, 150 whole steps), the order reversed every other round. The
+steps without cameras, 150 renders, 150 whole steps, after one such block not counted, which
+compiles the copies' loops), the order reversed every other round. The
 trees then share the machine's noise second by second, which on a shared VM swings 2x between
 fresh processes; but they also share one process's memory and Panda3D engine (each renderer is
 drawn only when its tree renders).
@@ -107,9 +108,9 @@ class _Loaded:
         self.renderer = load("sim.render").TownRenderer(self.town, load("contract").CAMERA_NAMES)
         self.renderer.set_weather(load("sim.weather").weather("clear_noon"))
         self._counts = "vehicles" in inspect.signature(self.throughput._drive).parameters
-        self.drive(20)
-        self.drive(20, self.renderer)
-        self.throughput._render_only(self.renderer, self.town, 20)
+        # The copies' compiled loops are not cached yet: one whole block, not counted, compiles
+        # them all (some run only when a walker starts to cross or a junction is near).
+        self.block()
 
     def drive(self, steps: int, renderer=None) -> float:
         if self._counts:
