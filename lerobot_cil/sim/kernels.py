@@ -1,8 +1,10 @@
 """The simulator step's inner loops, compiled (numba; cached on disk after the first run, which
-compiles them in about 7 s).
+compiles them in about 15 s).
 
-Traffic, walkers and the ego car's checks handle a few dozen agents, so a numpy expression over
-them costs its call overhead, not its arithmetic: the step made some 480 Python and numpy calls.
+Traffic, walkers, the expert and the ego car's checks handle a few dozen agents, so a numpy
+expression over them costs its call overhead, not its arithmetic: the step made some 480 Python
+and numpy calls (about 215 with these loops). The renderer's read-back (`camera_frames`) is here
+too: one pass over the frame instead of numpy's four.
 These loops do the same float64 arithmetic with the same comparisons, in the same order except
 for a few sums and two-term dot products (numpy sums pairwise and its matmul may fuse multiply-adds)
 whose results only meet thresholds, so a seed drives the same episode as before them (tested).
