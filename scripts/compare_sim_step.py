@@ -8,8 +8,8 @@ Every tree is measured through its own `lerobot_cil.sim.throughput` helpers on t
 among 15 cars and 25 walkers without cameras, renders of 3 cameras alone (empty streets), and
 whole steps with 3 cameras, after a warm-up that loads the tree's compiled loops.
 
-By default each round runs every tree in turn (the old ones first, then this one), each in a
-fresh process of this venv's Python with that tree first on PYTHONPATH: 600 steps without
+By default each round runs every tree in turn, always in the same order (the old ones first,
+then this one), each in a fresh process of this venv's Python with that tree first on PYTHONPATH: 600 steps without
 cameras, 400 renders, 500 whole steps.
 
 `--in_one_process` loads every tree into this one process instead, each as a renamed copy of its
@@ -97,7 +97,9 @@ def renamed_copy(tree: Path, name: str, folder: Path) -> None:
 
 
 class _Loaded:
-    """One tree's simulator, loaded under its renamed package, with its town and renderer."""
+    """One tree's simulator, loaded under its renamed package, with its town and two renderers:
+    one for whole steps, which places cars and walkers, and one that only ever draws the empty
+    streets (the render-alone figure, as in a fresh process)."""
 
     def __init__(self, package: str):
         def load(module: str):
@@ -105,8 +107,12 @@ class _Loaded:
 
         self.throughput = load("sim.throughput")
         self.town = load("sim.town").make_town("town1")
-        self.renderer = load("sim.render").TownRenderer(self.town, load("contract").CAMERA_NAMES)
-        self.renderer.set_weather(load("sim.weather").weather("clear_noon"))
+        cameras, clear_noon = load("contract").CAMERA_NAMES, load("sim.weather").weather("clear_noon")
+        self.renderer, self.empty_streets = (
+            load("sim.render").TownRenderer(self.town, cameras) for _ in "12"
+        )
+        for renderer in (self.renderer, self.empty_streets):
+            renderer.set_weather(clear_noon)
         self._counts = "vehicles" in inspect.signature(self.throughput._drive).parameters
         # The copies' compiled loops are not cached yet: one whole block, not counted, compiles
         # them all (some run only when a walker starts to cross or a junction is near).
@@ -120,7 +126,7 @@ class _Loaded:
     def block(self) -> dict[str, float]:
         return {
             "without cameras": self.drive(300),
-            "render 3 cam": self.throughput._render_only(self.renderer, self.town, 150),
+            "render 3 cam": self.throughput._render_only(self.empty_streets, self.town, 150),
             "step 3 cam": self.drive(150, self.renderer),
         }
 

@@ -142,6 +142,10 @@ def test_walkers_stand_beside_their_path_and_the_fleet_lists_every_vehicle(town)
     assert np.array_equal(circles, cars[:, None] + offsets[None, :, None] * headings[:, None])
     discs = sim.collider.discs_of(ego.position, ego.heading)
     assert np.array_equal(discs, sim.collider.disc_centres(np.array([[ego.x, ego.y, ego.yaw]]))[0])
+    for x, y, yaw in np.random.default_rng(8).uniform(-200.0, 200.0, (50, 3)):
+        heading = np.array([np.cos(yaw), np.sin(yaw)])
+        one = sim.collider.disc_centres(np.array([[x, y, yaw]]))[0]
+        assert np.array_equal(sim.collider.discs_of(np.array([x, y]), heading), one)
     out = kernels.fleet(cars, headings, traffic.speed, circles, ego.position, ego.heading, ego.speed, discs)
     speeds = np.concatenate([traffic.speed, [ego.speed]])
     expected = (
@@ -152,6 +156,32 @@ def test_walkers_stand_beside_their_path_and_the_fleet_lists_every_vehicle(town)
         np.repeat(speeds, 3),
     )
     assert all(np.array_equal(a, b) for a, b in zip(out, expected, strict=True))
+
+
+def _walk_in_python(s, direction, speed, walking, dt, low, high):
+    """The sidewalk stride as a plain loop over a `walking` mask (what the kernel took before)."""
+    for k in range(len(s)):
+        if walking[k]:
+            s[k] += direction[k] * speed[k] * dt
+            if s[k] < low or s[k] > high[k]:
+                direction[k] = -direction[k]
+        s[k] = min(max(s[k], low), high[k])
+
+
+def test_walkers_start_crossing_from_the_sidewalk_only_and_walk_only_there():
+    rng = np.random.default_rng(9)
+    crossing, arrived = rng.random(60) < 0.3, rng.random(60) < 0.2
+    draws = rng.random(60)
+    expected = np.flatnonzero(~crossing & ~arrived & (draws < 0.5))
+    assert len(expected)
+    assert np.array_equal(kernels.walkers_starting(crossing, arrived, draws, 0.5), expected)
+    s, direction = rng.uniform(8.0, 64.0, 60), rng.choice([-1.0, 1.0], 60)
+    speed, high = rng.uniform(1.0, 1.6, 60), np.full(60, 61.0)
+    want_s, want_direction = s.copy(), direction.copy()
+    _walk_in_python(want_s, want_direction, speed, ~crossing & ~arrived, 2.0, 12.0, high)
+    kernels.walkers_walk(s, direction, speed, crossing, arrived, 2.0, 12.0, high)
+    assert np.array_equal(s, want_s) and np.array_equal(direction, want_direction)
+    assert ((s == 12.0) | (s == 61.0)).any()  # some reached an end of their walk and turned back
 
 
 def test_the_first_deeper_candidate_is_numpys_first_over_the_margin():
@@ -223,7 +253,7 @@ def test_the_experts_target_speed_is_the_numpy_rule(town):
         walkers = np.concatenate([ahead + rng.normal(0.0, 3.0, (2, 2)), rng.uniform(-50, 300, (5, 2))])
         got = expert.target_speed(float(s), obstacles, frozenset(), walkers)
         want = _expert_speed_in_numpy(expert, float(s), obstacles, walkers)
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        assert got == want  # the same float64 operations in the same order
         checked += 1
         slowed += want < min(expert.params.cruise, expert.curve_speed.min()) - 0.5
     assert checked == 300 and slowed > 20  # the obstacles did slow it down, often

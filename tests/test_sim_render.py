@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("panda3d")
 
-from lerobot_cil.sim.render import TownRenderer, _texture
+from lerobot_cil.sim.render import TownRenderer, _haze_weights, _texture
 from lerobot_cil.sim.tasks import task_route
 from lerobot_cil.sim.town import make_town
 from lerobot_cil.sim.weather import TEST_WEATHERS, TRAIN_WEATHERS, weather
@@ -145,21 +145,32 @@ def test_set_weather_relights_the_town(renderers):
 
 
 @pytest.mark.parametrize("fog_density", [0.0, 0.02, 0.08])
-def test_read_back_is_panda3ds_rgb_flipped_and_hazed(renderers, fog_density):
+@pytest.mark.parametrize("cameras", [None, ("center",)])
+def test_read_back_is_panda3ds_rgb_flipped_and_hazed(renderers, fog_density, cameras):
     """The compiled read-back gives Panda3D's own RGB conversion of the buffer, top row first,
-    with the integer haze (in * keep + add) >> 8 of uint16 numpy arithmetic."""
-    r = renderers["town1"]
-    base = weather("foggy_morning")
-    r.set_weather(dataclasses.replace(base, fog_density=fog_density))
+    with the integer haze of uint16 numpy arithmetic, (in * keep + add) >> 8, whose terms were
+    once tiled over every pixel of a row: the same values, per row and channel."""
+    r = renderers["town1"] if cameras is None else TownRenderer(make_town("town2"), cameras)
+    r.set_weather(dataclasses.replace(weather("foggy_morning"), fog_density=fog_density))
     frames = r.render(*pose(r.town))
     image = np.concatenate([frames[c] for c in r.cameras])
-    rgb = np.frombuffer(r._tex.get_ram_image_as("RGB"), dtype=np.uint8).reshape(-1, 200, 3)[::-1]
+    width = r.image_size[1]
+    rgb = np.frombuffer(r._tex.get_ram_image_as("RGB"), dtype=np.uint8).reshape(-1, width, 3)[::-1]
     if fog_density == 0.0:
         assert r._haze is None
         expected = rgb
     else:
-        keep, add = r._haze.keep[:, None, None], r._haze.add[:, None, :]
+        weights = np.tile(_haze_weights(fog_density, r._rows), len(r.cameras))[:, None]
+        keep = np.round((1.0 - weights) * 256.0).astype(np.uint16)
+        fog = np.tile(np.asarray(r.weather.fog, dtype=np.float32) * 255.0, width)[None] * weights
+        add = np.round(fog * 256.0).astype(np.uint16)  # (rows, width * 3), as the numpy haze had it
+        assert np.array_equal(keep[:, 0], r._haze.keep)
+        assert np.array_equal(
+            add.reshape(len(add), width, 3), np.broadcast_to(r._haze.add[:, None], (len(add), width, 3))
+        )
         assert (255 * keep.astype(np.int64) + add).max() < 2**16  # uint16 arithmetic does not wrap
-        expected = ((rgb * keep + add) >> 8).astype(np.uint8)
+        expected = ((rgb.reshape(len(add), -1) * keep + add) >> 8).astype(np.uint8).reshape(rgb.shape)
         assert not np.array_equal(expected, rgb)
     assert np.array_equal(image, expected)
+    if cameras is not None:
+        r.close()

@@ -24,7 +24,7 @@ class ExpertParams:
 
 
 def _points(points: np.ndarray | None) -> np.ndarray:
-    return _NONE if points is None else np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    return _NONE if points is None else np.ascontiguousarray(points, dtype=np.float64)
 
 
 _NONE = np.zeros((0, 2))

@@ -447,6 +447,8 @@ def camera_frames(bgra, keep, add, hazy):
     pass; with `hazy`, each value v of channel c in output row r becomes (v * keep[r] + add[r, c])
     >> 8, the integer haze of `render._Haze` (no overflow: 255 * keep + add < 2^16)."""
     rows, width = bgra.shape[0], bgra.shape[1]
+    if hazy and (len(keep) != rows or add.shape[0] != rows or add.shape[1] != 3):
+        raise ValueError("the haze has not one weight and one fog term per row")
     out = np.empty((rows, width, 3), dtype=np.uint8)
     for r in range(rows):
         src, dst = bgra[rows - 1 - r], out[r]

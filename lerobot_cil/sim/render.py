@@ -590,7 +590,11 @@ class TownRenderer:
         height, width = self.image_size
         # The texture's first row is the bottom one, its pixels BGRA: flipped, reordered and hazed in
         # one pass (numpy took four, and Panda3D's conversion to RGB one more).
-        bgra = np.frombuffer(self._tex.get_ram_image(), dtype=np.uint8).reshape(-1, width, 4)
+        tex = self._tex
+        # p3tinydisplay's buffer is 8-bit BGRA; any other layout is converted by Panda3D first.
+        native = tex.get_num_components() == 4 and tex.get_component_width() == 1
+        raw = tex.get_ram_image() if native else tex.get_ram_image_as("BGRA")
+        bgra = np.frombuffer(raw, dtype=np.uint8).reshape(height * len(self.cameras), width, 4)
         haze = self._haze or _NO_HAZE
         image = kernels.camera_frames(bgra, haze.keep, haze.add, self._haze is not None)
         return {name: image[i * height : (i + 1) * height] for i, name in enumerate(self.cameras)}
