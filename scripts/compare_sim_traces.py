@@ -12,7 +12,8 @@ In each tree (a fresh process of this venv's Python with that tree first on PYTH
 - frames: 60 whole steps of 15 cars and 25 walkers per town, camera set (3 cameras, the centre
   one) and weather preset, hashed.
 
-It prints "identical" or the first step and column that differ, and exits 1 on a difference. A
+It prints "identical", or the index of the first value of the flattened trace that differs and
+the first differing log or frame line, and exits 1 on a difference. A
 change that is meant to keep `SIMULATOR_VERSION` must pass this against the commit before it.
 """
 
