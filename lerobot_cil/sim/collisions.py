@@ -83,11 +83,11 @@ class BodyCollider:
     def disc_centres(self, poses: np.ndarray) -> np.ndarray:
         """(poses, 3, 2) centres of the body discs of each pose."""
         heading = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=-1)
-        return poses[:, None, :2] + self.discs[None, :, None] * heading[:, None, :]
+        return kernels.disc_centres(np.ascontiguousarray(poses[:, :2]), heading, self.discs)
 
     def discs_of(self, position: np.ndarray, heading: np.ndarray) -> np.ndarray:
         """(3, 2) `disc_centres` of one pose given as its position and unit heading (fewer calls)."""
-        return position + self.discs[:, None] * heading
+        return kernels.disc_centres(position[None], heading[None], self.discs)[0]
 
     def _static(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Body samples on obstacle cells and whether any sample is off the map, per pose."""
