@@ -11,8 +11,8 @@ from lerobot_cil.sim.agents import ExpertAgent
 from lerobot_cil.sim.collisions import BodyCollider
 from lerobot_cil.sim.expert import Expert
 from lerobot_cil.sim.tasks import random_route
-from lerobot_cil.sim.town import make_town
-from lerobot_cil.sim.traffic import LOOK_AHEAD, PATH_CLEARANCE, Traffic, _lane_network
+from lerobot_cil.sim.town import CELL, make_town
+from lerobot_cil.sim.traffic import _DISC_OFFSETS, LOOK_AHEAD, PATH_CLEARANCE, Traffic, _lane_network
 from lerobot_cil.sim.vehicle import VehicleParams
 from lerobot_cil.sim.world import Simulation
 
@@ -197,6 +197,119 @@ def test_the_first_deeper_candidate_is_numpys_first_over_the_margin():
         assert kernels.first_deeper(static, vehicle, pedestrian, 0.2) == expected
     zero, grazing = np.zeros(3), np.array([0.0, 1e-9, 2e-9])  # exactly at the margin is not deeper
     assert kernels.first_deeper(zero, zero, grazing, 0.2) == 1
+
+
+def test_one_call_for_the_bodys_push_is_the_penetration_check_where_the_poses_are_clear(town):
+    collider = BodyCollider(town, VehicleParams())
+    clear_cells = town.clear_of_obstacles(collider.reach)
+    rng = np.random.default_rng(11)
+    roads = town.lanes[sorted(town.lanes)[3]].points
+    checked = {"clear": 0, "not clear": 0, "pushes": 0}
+    for _ in range(400):
+        start = roads[int(rng.integers(len(roads)))] + rng.normal(0.0, 3.0, 2)
+        yaw = rng.uniform(-np.pi, np.pi)
+        steps = np.arange(5)[:, None] * rng.uniform(0.0, 0.3) * np.array([np.cos(yaw), np.sin(yaw)])
+        poses = np.column_stack([start + steps, yaw + rng.normal(0.0, 0.02, 5)])
+        cars = (poses[-1, :2] + rng.normal(0.0, 3.0, (3, 2)))[:, None] + rng.normal(0.0, 1.0, (3, 3, 2))
+        walkers = poses[-1, :2] + rng.normal(0.0, 2.0, (4, 2))
+        clear, k, car, walker = kernels.body_push(
+            poses, np.cos(poses[:, 2]), np.sin(poses[:, 2]), collider.discs, cars.reshape(-1, 2),
+            2 * collider.radius, walkers, collider.radius + 0.3, collider.reach, town.origin, 1.0 / CELL,
+            clear_cells, CELL,
+        )  # fmt: skip
+        pen = collider.penetration(poses, cars, walkers)
+        if not clear:  # then the caller runs the whole check: something static is near
+            assert (
+                kernels.cells_clear(poses[:, 0], poses[:, 1], town.origin, 1.0 / CELL, clear_cells) is False
+            )
+            checked["not clear"] += 1
+            continue
+        assert not pen.static.any() and not pen.off_map.any()
+        assert k == kernels.first_deeper(pen.static, pen.vehicle, pen.pedestrian, CELL)
+        if k >= 0:
+            assert car == (pen.vehicle[k + 1] > pen.vehicle[0] + 1e-9)
+            assert walker == (pen.pedestrian[k + 1] > pen.pedestrian[0] + 1e-9)
+            checked["pushes"] += 1
+        checked["clear"] += 1
+    assert min(checked.values()) > 10, checked
+
+
+def test_the_traffic_s_poses_come_with_their_body_discs(town):
+    traffic = Traffic(town, 20, np.random.default_rng(12))
+    position, heading = traffic.paths.pose(traffic.piece, traffic.s)
+    got = kernels.path_poses_discs(*traffic.paths.arrays, traffic.piece, traffic.s, _DISC_OFFSETS)
+    assert np.array_equal(got[0], position) and np.array_equal(got[1], heading)
+    assert np.array_equal(got[2], kernels.disc_centres(position, heading, _DISC_OFFSETS))
+    for _ in range(60):  # the move reports whether a car went past the end of its piece
+        speed, s = traffic.speed.copy(), traffic.s.copy()
+        _, target, remaining, approaching, _ = traffic._plan(
+            np.full((3, 2), 1e6), np.full(2, 1e6), np.zeros((0, 2))
+        )
+        past = kernels.traffic_move(
+            target, remaining, approaching, traffic.holding, speed, s, np.full(len(s), np.inf), 0.5, 0.3,
+            traffic.paths.length, traffic.piece,
+        )  # fmt: skip
+        assert past == bool((s > traffic.paths.length[traffic.piece]).any())
+        traffic.step(0.5, np.full((3, 2), 1e6), np.full(2, 1e6))
+
+
+def _may_cross_in_numpy(walker, vehicles, headings, speeds):
+    """Pedestrians' gap acceptance as it was written in numpy before its compiled loop."""
+    if not len(vehicles):
+        return True
+    rel = walker - vehicles
+    distance = np.linalg.norm(rel, axis=1)
+    coming = (rel * headings).sum(axis=1) > 0.3 * distance
+    needed = 7.0 + 1.0 * speeds + speeds**2 / (2 * 3.0)
+    return not bool((coming & (distance < needed)).any() or (distance < 7.0).any())
+
+
+def test_a_walker_may_cross_by_the_numpy_gap_rule():
+    rng = np.random.default_rng(13)
+    outcomes = set()
+    for _ in range(500):
+        n = int(rng.integers(0, 5))
+        vehicles, speeds = rng.uniform(-40.0, 40.0, (n, 2)), rng.uniform(0.0, 9.0, n)
+        angle = rng.uniform(-np.pi, np.pi, n)
+        headings = np.column_stack([np.cos(angle), np.sin(angle)])
+        walker = rng.uniform(-5.0, 5.0, 2)
+        want = _may_cross_in_numpy(walker, vehicles, headings, speeds)
+        assert kernels.may_cross(walker[0], walker[1], vehicles, headings, speeds, 7.0, 1.0, 3.0) == want
+        outcomes.add(want)
+    assert outcomes == {True, False}
+
+
+def test_the_experts_one_call_is_its_progress_its_pursuit_point_and_its_speed(town):
+    route = random_route(town, np.random.default_rng(14), min_length=120.0)
+    expert, path = Expert(route), route.path
+    p = expert.params
+    rng = np.random.default_rng(15)
+    beyond = 0
+    for i in np.linspace(0, len(path.s) - 1, 200).astype(int):
+        x, y = path.points[i] + rng.normal(0.0, 0.5, 2)
+        speed, index = rng.uniform(0.0, 8.0), max(0, int(i) - int(rng.integers(0, 8)))
+        obstacles, walkers = (
+            path.points[i] + rng.normal(0.0, 8.0, (3, 2)),
+            path.points[i] + rng.normal(0.0, 6.0, (2, 2)),
+        )
+        got = kernels.expert_pursuit(
+            path.s, path.points, path.tangents, expert._braking, index, x, y, speed, obstacles, walkers,
+            p.lookahead_min, p.lookahead_gain, p.cruise, p.comfort_brake, p.stop_gap, 2.4**2, 2.6**2,
+        )  # fmt: skip
+        expert.progress.index = index
+        s = expert.progress.update(np.array([x, y]))
+        lookahead = max(p.lookahead_min, p.lookahead_gain * speed + 2.0)
+        point, _ = path.at(s + lookahead)
+        if s + lookahead > path.length:
+            point = path.points[-1] + path.tangents[-1] * (s + lookahead - path.length)
+            beyond += 1
+        want = (expert.progress.index, s, float(point[0]) - x, float(point[1]) - y)
+        assert got[:4] == want
+        assert got[4] == kernels.expert_speed(
+            path.s, path.points, expert._braking, s, obstacles, walkers, p.cruise, p.comfort_brake, p.stop_gap,
+            2.4**2, 2.6**2,
+        )  # fmt: skip
+    assert beyond > 0  # the last points look past the goal
 
 
 def test_clear_between_is_numpys_nearest_distance_over_the_stretch(town):

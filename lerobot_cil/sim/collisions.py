@@ -126,19 +126,28 @@ class BodyCollider:
         poses = np.empty((len(candidates) + 1, 3))
         poses[0] = current.x, current.y, current.yaw
         poses[1:] = candidates[:, :3]
-        pen = self.penetration(poses, cars, walkers)
-        k = kernels.first_deeper(pen.static, pen.vehicle, pen.pedestrian, CELL)  # the one that pushes in
         blocked = dict.fromkeys(CATEGORIES, False)
+        town = self.town
+        # Where every pose is clear of obstacles and of the map's edge (nearly always), one call.
+        clear, k, blocked["vehicle"], blocked["pedestrian"] = kernels.body_push(
+            poses, np.cos(poses[:, 2]), np.sin(poses[:, 2]), self.discs, cars.reshape(-1, 2), 2 * self.radius,
+            walkers.reshape(-1, 2), self.radius + PEDESTRIAN_RADIUS, self.reach, town.origin, 1.0 / CELL,
+            town.clear_of_obstacles(self.reach), CELL,
+        )  # fmt: skip
+        off_map = False
+        if not clear:
+            pen = self.penetration(poses, cars, walkers)
+            k = kernels.first_deeper(pen.static, pen.vehicle, pen.pedestrian, CELL)  # the one that pushes in
+            if k >= 0:
+                for name in CATEGORIES:
+                    blocked[name] = bool(getattr(pen, name)[k + 1] > getattr(pen, name)[0] + 1e-9)
+            off_map = bool(pen.off_map[k if k >= 0 else -1])
         if k < 0:
             end = VehicleState(*candidates[-1].tolist())
-            off_map = bool(pen.off_map[-1])
         else:
-            for name in CATEGORIES:
-                blocked[name] = bool(getattr(pen, name)[k + 1] > getattr(pen, name)[0] + 1e-9)
             x, y, yaw = candidates[k - 1, :3].tolist() if k > 0 else (current.x, current.y, current.yaw)
             # Stopped where it was; the wheels still turn as steered (they do at a standstill).
             end = VehicleState(x, y, yaw, 0.0, float(candidates[-1, 4]))
-            off_map = bool(pen.off_map[k])
         if any(blocked.values()) or any(self.contacts.touching.values()):
             self._update_contacts(end, blocked, cars, walkers)
         return end, blocked, off_map

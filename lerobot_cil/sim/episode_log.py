@@ -4,6 +4,8 @@ benchmark writes these into every episode record, so a figure can be traced to t
 the traffic that produced it.
 """
 
+from functools import cache
+
 import numpy as np
 
 from lerobot_cil.contract import COMMAND_NAMES, FOLLOW
@@ -25,12 +27,19 @@ def _roads_out(town: Town, node: int) -> list[tuple[int, np.ndarray]]:
     return roads
 
 
+@cache
+def _junctions(town: Town) -> tuple[np.ndarray, np.ndarray, dict[int, list[tuple[int, np.ndarray]]]]:
+    """The intersections of a town, their centres and `_roads_out` of each (built once per town:
+    it was a millisecond of every episode's start)."""
+    nodes = np.array([v for v in range(len(town.nodes)) if town.is_intersection(v)])
+    centres = town.nodes[nodes] if len(nodes) else np.zeros((0, 2))
+    return nodes, centres, {int(v): _roads_out(town, int(v)) for v in nodes}
+
+
 class EpisodeLog:
     def __init__(self, town: Town):
         self.town = town
-        self._nodes = np.array([v for v in range(len(town.nodes)) if town.is_intersection(v)])
-        self._centres = town.nodes[self._nodes] if len(self._nodes) else np.zeros((0, 2))
-        self._roads = {int(v): _roads_out(town, int(v)) for v in self._nodes}
+        self._nodes, self._centres, self._roads = _junctions(town)
         self.commands: list[str] = []
         self.intersections: list[dict] = []
         self.pedestrians_ahead: set[int] = set()

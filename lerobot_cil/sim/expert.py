@@ -28,6 +28,7 @@ def _points(points: np.ndarray | None) -> np.ndarray:
 
 
 _NONE = np.zeros((0, 2))
+_MARGINS2 = (2.4**2, 2.6**2)  # squared: of a vehicle, of a walker to the path ahead
 
 
 class Expert:
@@ -63,9 +64,12 @@ class Expert:
         # Walkers on the sidewalk are 3 m from the lane centre, outside the margin.
         target = kernels.expert_speed(
             path.s, path.points, self._braking, float(s), _points(obstacles), _points(walkers), p.cruise,
-            p.comfort_brake, p.stop_gap, 2.4**2, 2.6**2,
+            p.comfort_brake, p.stop_gap, *_MARGINS2,
         )  # fmt: skip
-        # Wait before an intersection another car is crossing.
+        return self._wait_at_junction(s, target, busy_nodes)
+
+    def _wait_at_junction(self, s: float, target: float, busy_nodes) -> float:
+        """Wait before an intersection another car is crossing."""
         junction = self.next_intersection(s)
         if junction is not None and junction[0] in busy_nodes and s < junction[1] - 0.5:
             target = min(target, float(np.sqrt(2 * 3.0 * max(0.0, junction[1] - 1.0 - s))))
@@ -81,17 +85,18 @@ class Expert:
         """(steering, throttle) in the contract's ranges; `obstacles`: other cars' centres (n, 2),
         `busy_nodes`: intersections other cars are crossing, `walkers`: pedestrians (m, 2)."""
         p, state, path = self.params, vehicle.state, self.route.path
-        s = self.progress.update(state.position)
-        lookahead = max(p.lookahead_min, p.lookahead_gain * state.speed + 2.0)
-        target_point, _ = path.at(s + lookahead)
-        if s + lookahead > path.length:  # extend the last direction beyond the goal
-            target_point = path.points[-1] + path.tangents[-1] * (s + lookahead - path.length)
-        dx, dy = float(target_point[0]) - state.x, float(target_point[1]) - state.y
+        # Where it is on the route (as `Progress.update`), the pure-pursuit target and the speed
+        # for what is ahead (as `target_speed`), in one compiled call.
+        self.progress.index, s, dx, dy, target = kernels.expert_pursuit(
+            path.s, path.points, path.tangents, self._braking, self.progress.index, state.x, state.y,
+            state.speed, _points(obstacles), _points(walkers), p.lookahead_min, p.lookahead_gain, p.cruise,
+            p.comfort_brake, p.stop_gap, *_MARGINS2,
+        )  # fmt: skip
         alpha = math.atan2(dy, dx) - state.yaw
         alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
         wheel = math.atan2(2 * vehicle.params.wheelbase * math.sin(alpha), max(math.hypot(dx, dy), 1e-3))
         steering = min(max(-wheel / vehicle.params.max_steer, -1.0), 1.0)
-        target = self.target_speed(s, obstacles, busy_nodes, walkers)
+        target = self._wait_at_junction(s, target, busy_nodes)
         throttle = p.speed_gain * (target - state.speed)
         if target < 0.3 and state.speed < 0.5:
             throttle = -1.0  # hold still

@@ -45,6 +45,15 @@ def path_poses(key, seg_s, points, delta, span, direction, length, last_segment,
 
 
 @njit(cache=True)
+def path_poses_discs(key, seg_s, points, delta, span, direction, length, last_segment, pieces, s, offsets):
+    """`path_poses` and the `disc_centres` at `offsets` of those poses, in one call (the traffic)."""
+    position, heading = path_poses(
+        key, seg_s, points, delta, span, direction, length, last_segment, pieces, s
+    )
+    return position, heading, disc_centres(position, heading, offsets)
+
+
+@njit(cache=True)
 def path_at(s_points, points, tangents, s):
     """(x, y, tx, ty): `Path.at` of one polyline, position and unit tangent at `s` (clamped)."""
     s = min(max(s, 0.0), s_points[-1])
@@ -187,6 +196,46 @@ def walkers_cross(
 
 
 @njit(cache=True)
+def walkers_step(
+    key, seg_s, points, delta, span, direction, length, last_segment,
+    edge, s, lateral, side, speed, heading, crossing, waited, high, here, centre, normal, draws,
+    vehicles, headings, speeds, bodies, body_speeds, dt, offset, moving_speed, body_clearance2,
+    keep_off2, turn_back_s, chance, gap_margin, reaction_time, deceleration, low,
+):  # fmt: skip
+    """One step of every walker (see `Pedestrians.step`), in place: the crossing ones stride
+    (`walkers_cross`), those that draw a crossing start one where `may_cross`, the others walk
+    on (`walkers_walk`, `heading` their direction along the path). `here`, `centre`, `normal`:
+    `beside_paths` before the step; returns it after."""
+    arrived = walkers_cross(
+        here, centre, normal, lateral, side, speed, crossing, waited, bodies, body_speeds,
+        dt, offset, moving_speed, body_clearance2, keep_off2, turn_back_s,
+    )  # fmt: skip
+    for k in walkers_starting(crossing, arrived, draws, chance):
+        if may_cross(
+            here[k, 0], here[k, 1], vehicles, headings, speeds, gap_margin, reaction_time, deceleration
+        ):
+            crossing[k] = True
+    walkers_walk(s, heading, speed, crossing, arrived, dt, low, high)
+    return beside_paths(key, seg_s, points, delta, span, direction, length, last_segment, edge, s, lateral)
+
+
+@njit(cache=True)
+def may_cross(x, y, vehicles, headings, speeds, gap_margin, reaction_time, deceleration):
+    """Whether a walker at (x, y) may step onto the road: no vehicle (centres, unit headings,
+    speeds) coming towards it within its stopping distance plus `gap_margin`, and none within
+    `gap_margin` at all."""
+    for j in range(len(vehicles)):
+        rx, ry = x - vehicles[j, 0], y - vehicles[j, 1]
+        distance = np.sqrt(rx * rx + ry * ry)
+        coming = rx * headings[j, 0] + ry * headings[j, 1] > 0.3 * distance
+        v = speeds[j]
+        needed = gap_margin + reaction_time * v + v * v / (2 * deceleration)
+        if (coming and distance < needed) or distance < gap_margin:
+            return False
+    return True
+
+
+@njit(cache=True)
 def walkers_starting(crossing, arrived, draws, chance):
     """Walkers on the sidewalk (not crossing, not just arrived) whose draw decides to cross."""
     return np.flatnonzero(~crossing & ~arrived & (draws < chance))
@@ -248,6 +297,26 @@ def first_deeper(static, vehicle, pedestrian, cell):
         if static[k] * cell + vehicle[k] + pedestrian[k] > now:
             return k - 1
     return -1
+
+
+@njit(cache=True)
+def body_push(
+    poses, cos, sin, offsets, cars, car_contact, walkers, walker_contact, reach, origin, inverse_cell,
+    clear, cell,
+):  # fmt: skip
+    """`BodyCollider.resolve`'s checks in one call, where every pose is clear of obstacles and of the
+    map's edge (`cells_clear` on `clear`; else `clear` is False and nothing else is computed):
+    `first_deeper` of the poses' overlaps with `cars` and `walkers` (w, 2), and whether
+    that pose pushes deeper into a car (`cars`: their disc centres, (m, 2)) and into a walker
+    than pose 0."""
+    if not cells_clear(poses[:, 0], poses[:, 1], origin, inverse_cell, clear):
+        return False, -1, False, False
+    vehicle = disc_overlap(poses, cos, sin, offsets, cars, car_contact, reach)
+    pedestrian = disc_overlap(poses, cos, sin, offsets, walkers, walker_contact, reach)
+    k = first_deeper(np.zeros(len(poses)), vehicle, pedestrian, cell)
+    if k < 0:
+        return True, k, False, False
+    return True, k, vehicle[k + 1] > vehicle[0] + 1e-9, pedestrian[k + 1] > pedestrian[0] + 1e-9
 
 
 @njit(cache=True)
@@ -317,6 +386,30 @@ def expert_speed(
 
 
 @njit(cache=True)
+def expert_pursuit(
+    path_s, points, tangents, braking, index, x, y, speed, obstacles, walkers, lookahead_min,
+    lookahead_gain, cruise, comfort_brake, stop_gap, obstacle_margin2, walker_margin2,
+):  # fmt: skip
+    """The expert's step along its route in one call (see `Expert.act`): its route point nearest
+    (x, y) (`Progress.update` from `index`), the arc length there, the offset (dx, dy) from the car
+    to the pure-pursuit target point (beyond the goal on the last direction) and `expert_speed`."""
+    n = len(path_s)
+    index = nearest_point(points, max(0, index - 10), min(n, index + 80), x, y)
+    s = path_s[index]
+    lookahead = max(lookahead_min, lookahead_gain * speed + 2.0)
+    px, py, _, _ = path_at(path_s, points, tangents, s + lookahead)
+    length = path_s[n - 1]
+    if s + lookahead > length:  # extend the last direction beyond the goal
+        px = points[n - 1, 0] + tangents[n - 1, 0] * (s + lookahead - length)
+        py = points[n - 1, 1] + tangents[n - 1, 1] * (s + lookahead - length)
+    target = expert_speed(
+        path_s, points, braking, s, obstacles, walkers, cruise, comfort_brake, stop_gap, obstacle_margin2,
+        walker_margin2,
+    )  # fmt: skip
+    return index, s, px - x, py - y, target
+
+
+@njit(cache=True)
 def body_ground(
     x, y, cos, sin, offsets, origin, inverse_cell, cls, lane_dir, is_road, is_off_road, is_obstacle
 ):
@@ -362,9 +455,31 @@ def traffic_targets(
 
 
 @njit(cache=True)
-def traffic_move(target, remaining, approaching, holding, speed, s, gaps, dt, stop_margin):
+def traffic_plan(
+    key, seg_s, points, delta, span, direction, length, last_segment, slow, at_junction,
+    piece, s, next_piece, yields, speed, cruise, on_connector, holding, next_junction,
+    centres, ego_discs, walkers, ego_ahead, look_ahead, near2, clearance2, half_length,
+):  # fmt: skip
+    """`traffic_gaps` (the obstacles: the cars' centres, the ego car's discs, the walkers, and the
+    point `ego_ahead` last), then `traffic_targets`, in one call: (gaps, target, remaining,
+    approaching, asks)."""
+    obstacles = np.concatenate((centres, ego_discs, walkers, ego_ahead.reshape(1, 2)))
+    gaps = traffic_gaps(
+        key, seg_s, points, delta, span, direction, length, last_segment,
+        piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length,
+    )  # fmt: skip
+    target, remaining, approaching, asks = traffic_targets(
+        length, slow, at_junction, piece, s, speed, cruise, on_connector, holding, next_junction, gaps
+    )
+    return gaps, target, remaining, approaching, asks
+
+
+@njit(cache=True)
+def traffic_move(target, remaining, approaching, holding, speed, s, gaps, dt, stop_margin, length, piece):
     """The cars accelerate towards their targets (stopping before an intersection they wait for)
-    and move along their pieces, never further than what is in the way (`speed`, `s` in place)."""
+    and move along their pieces, never further than what is in the way (`speed`, `s` in place).
+    Returns whether any car is now past the end of its piece (`length`)."""
+    past_end = False
     for k in range(len(s)):
         goal = target[k]
         if approaching[k] and not holding[k]:
@@ -374,6 +489,8 @@ def traffic_move(target, remaining, approaching, holding, speed, s, gaps, dt, st
         distance = min(v * dt, max(0.0, gaps[k] - stop_margin))
         speed[k] = min(v, distance / dt)
         s[k] += distance
+        past_end |= s[k] > length[piece[k]]
+    return past_end
 
 
 @njit(cache=True)

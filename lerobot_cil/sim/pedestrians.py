@@ -83,15 +83,6 @@ class Pedestrians:
             )
         return self._positions
 
-    def _may_cross(self, k: int, vehicles: np.ndarray, headings: np.ndarray, speeds: np.ndarray) -> bool:
-        if not len(vehicles):
-            return True
-        rel = self.positions()[k] - vehicles
-        distance = np.linalg.norm(rel, axis=1)
-        coming = (rel * headings).sum(axis=1) > 0.3 * distance
-        needed = GAP_MARGIN + REACTION_TIME * speeds + speeds**2 / (2 * ACCEPTED_DECELERATION)
-        return not bool((coming & (distance < needed)).any() or (distance < GAP_MARGIN).any())
-
     def step(
         self,
         dt: float,
@@ -106,33 +97,16 @@ class Pedestrians:
         the speed of the vehicle each disc belongs to."""
         if not len(self):
             return
-        # Crossing walkers move towards the far sidewalk unless a vehicle is in the way.
+        # Crossing walkers move towards the far sidewalk unless a vehicle is in the way; the others
+        # walk along the sidewalk, turning back before the junctions, and now and then decide to cross.
         here = self.positions()  # also the centre line and normal under each walker
-        arrived = kernels.walkers_cross(
-            here,
-            self._centre,
-            self._normal,
-            self.lateral,
-            self.side,
-            self.speed,
-            self.crossing,
-            self.waited,
-            np.ascontiguousarray(bodies, dtype=np.float64).reshape(-1, 2),
-            np.asarray(body_speeds, dtype=np.float64),
-            dt,
-            SIDEWALK_OFFSET,
-            MOVING,
-            BODY_CLEARANCE**2,
-            KEEP_OFF**2,
-            TURN_BACK_S,
-        )
-        # The others walk along the sidewalk, turning back before the junctions, and now and then
-        # decide to cross.
-        draws = self.rng.random(len(self))
-        for k in kernels.walkers_starting(self.crossing, arrived, draws, CROSS_RATE * dt):
-            if self._may_cross(int(k), vehicles, headings, speeds):
-                self.crossing[k] = True
-        kernels.walkers_walk(
-            self.s, self.direction, self.speed, self.crossing, arrived, dt, JUNCTION_CLEARANCE, self._high
-        )
-        self._positions = None
+        self._positions, self._centre, self._normal = kernels.walkers_step(
+            *self.paths.arrays, self.edge, self.s, self.lateral, self.side, self.speed, self.direction,
+            self.crossing, self.waited, self._high, here, self._centre, self._normal,
+            self.rng.random(len(self)), np.ascontiguousarray(vehicles, dtype=np.float64).reshape(-1, 2),
+            np.ascontiguousarray(headings, dtype=np.float64).reshape(-1, 2),
+            np.asarray(speeds, dtype=np.float64), np.ascontiguousarray(bodies, dtype=np.float64).reshape(-1, 2),
+            np.asarray(body_speeds, dtype=np.float64), dt, SIDEWALK_OFFSET, MOVING, BODY_CLEARANCE**2,
+            KEEP_OFF**2, TURN_BACK_S, CROSS_RATE * dt, GAP_MARGIN, REACTION_TIME, ACCEPTED_DECELERATION,
+            JUNCTION_CLEARANCE,
+        )  # fmt: skip

@@ -25,6 +25,7 @@ LOOK_AHEAD = CAR.length / 2 + np.arange(12) * 1.4  # metres from the centre: the
 PATH_CLEARANCE = 2.2  # anything this close to a car's path ahead is in its way
 _DISC_OFFSETS = disc_offsets(CAR)  # along the heading, as the ego car's
 STOP_MARGIN = 0.3  # metres a car keeps to what blocks it, whatever its speed
+_NEAR2 = (LOOK_AHEAD[-1] + PATH_CLEARANCE) ** 2  # only what is this near a car can be on its path
 
 
 @cache
@@ -100,8 +101,11 @@ class Traffic:
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions (n, 2) and unit headings (n, 2) of every car; computed once per step."""
-        if self._poses is None:
-            self._poses = self.paths.pose(self.piece, self.s)
+        if self._poses is None:  # with the body discs, which the step needs too
+            position, heading, self._circles = kernels.path_poses_discs(
+                *self.paths.arrays, self.piece, self.s, _DISC_OFFSETS
+            )
+            self._poses = position, heading
         return self._poses
 
     def yaws(self) -> np.ndarray:
@@ -113,8 +117,7 @@ class Traffic:
 
     def circles(self) -> np.ndarray:
         """(cars, 3, 2) disc centres of every car's body, as for the ego car."""
-        if self._circles is None:
-            self._circles = kernels.disc_centres(*self.poses(), _DISC_OFFSETS)
+        self.poses()
         return self._circles
 
     # --- intersections: one vehicle at a time, granted on request -----------------------------
@@ -139,24 +142,20 @@ class Traffic:
 
     # --- one step --------------------------------------------------------------------------------
 
+    def _plan(self, ego_discs: np.ndarray, ego_ahead: np.ndarray, walkers: np.ndarray) -> tuple:
+        """`kernels.traffic_plan` of this step: (gaps, target, remaining, approaching, asks)."""
+        return kernels.traffic_plan(
+            *self.paths.arrays, self._slow, self._at_junction, self.piece, self.s, self.next_piece,
+            self.yields, self.speed, self.cruise, self.on_connector, self.holding, self.next_junction,
+            self.centres(), ego_discs, walkers, ego_ahead, LOOK_AHEAD, _NEAR2, PATH_CLEARANCE**2,
+            CAR.length / 2,
+        )  # fmt: skip
+
     def _gaps(self, ego_discs: np.ndarray, ego_ahead: np.ndarray, walkers: np.ndarray) -> np.ndarray:
         """Free distance ahead of every car's front bumper along its path: anything within
         PATH_CLEARANCE of the path (other cars, walkers, the ego car; for yielding cars also where
         the ego car is about to be) is kept clear of. What is beside a car is passing it."""
-        obstacles = np.concatenate([self.centres(), ego_discs, walkers, ego_ahead[None]])
-        return kernels.traffic_gaps(
-            *self.paths.arrays,
-            self.piece,
-            self.s,
-            self.next_piece,
-            self.yields,
-            self.centres(),
-            obstacles,
-            LOOK_AHEAD,
-            (LOOK_AHEAD[-1] + PATH_CLEARANCE) ** 2,  # only what is this near a car can be on its path
-            PATH_CLEARANCE**2,
-            CAR.length / 2,
-        )
+        return self._plan(ego_discs, ego_ahead, walkers)[0]
 
     def step(
         self,
@@ -170,21 +169,17 @@ class Traffic:
         if not len(self):
             return
         walkers = np.zeros((0, 2)) if walkers is None else walkers
-        gaps = self._gaps(ego_discs, ego_ahead, walkers)
-        target, remaining, approaching, asks = kernels.traffic_targets(
-            self.paths.length, self._slow, self._at_junction, self.piece, self.s, self.speed, self.cruise,
-            self.on_connector, self.holding, self.next_junction, gaps,
-        )  # fmt: skip
+        gaps, target, remaining, approaching, asks = self._plan(ego_discs, ego_ahead, walkers)
         # Before an intersection: ask for it once close and nothing is in between; wait until granted.
         for k in asks.nonzero()[0]:
             self.holding[k] = self.request(int(self.next_junction[k]), int(k), bool(self.yields[k]))
         # Solid: never further than what is in the way, whatever the speed.
-        kernels.traffic_move(
-            target, remaining, approaching, self.holding, self.speed, self.s, gaps, dt, STOP_MARGIN
-        )
-        length = self.paths.length[self.piece]
-        for k in (self.s > length).nonzero()[0]:
-            self._next_piece(int(k))
+        if kernels.traffic_move(
+            target, remaining, approaching, self.holding, self.speed, self.s, gaps, dt, STOP_MARGIN,
+            self.paths.length, self.piece,
+        ):  # fmt: skip
+            for k in (self.s > self.paths.length[self.piece]).nonzero()[0]:
+                self._next_piece(int(k))
         self._poses = self._circles = None
 
     def _next_piece(self, k: int) -> None:

@@ -119,6 +119,7 @@ class Simulation:
             self.ego.state.position, self.ego.state.heading, self.command, self.walkers.positions()
         )
         self.frames: dict[str, np.ndarray] = {}
+        self._heading_yaw, self._heading = None, np.zeros(2)  # see `_ego_heading`
         self._render()
 
     @property
@@ -157,6 +158,14 @@ class Simulation:
     def expert_inputs(self) -> tuple[np.ndarray, set[int], np.ndarray]:
         """What the expert needs besides its own car: other cars, busy junctions, walkers."""
         return self.other_centres(), self.busy_nodes(), self.walkers.positions()
+
+    def _ego_heading(self) -> np.ndarray:
+        """`VehicleState.heading` of the ego car now, computed once per yaw: a step needs the heading
+        it ends with, and the next one starts with the same."""
+        yaw = self.ego.state.yaw
+        if yaw != self._heading_yaw:
+            self._heading_yaw, self._heading = yaw, self.ego.state.heading
+        return self._heading
 
     def distance_to_goal(self) -> float:
         return math.hypot(self.ego.state.x - self.goal[0], self.ego.state.y - self.goal[1])
@@ -219,7 +228,7 @@ class Simulation:
 
     def step(self, steering: float, throttle: float) -> StepResult:
         ego, start = self.ego, self.ego.state
-        before, heading = start.position, start.heading
+        before, heading = start.position, self._ego_heading()
         self._claim_intersections()
         discs = self.collider.discs_of(before, heading)
         ahead = before + heading * min(3.0, start.speed)  # where the ego car is about to be
@@ -254,7 +263,7 @@ class Simulation:
         self.trajectory.append(position)
         infractions = check(self.town, ego, self.collider.contacts.touching)
         onsets = self.counter.update(infractions)
-        self.log.update(position, ego.state.heading, self.command, self.walkers.positions())
+        self.log.update(position, self._ego_heading(), self.command, self.walkers.positions())
         success = self.distance_to_goal() <= SUCCESS_RADIUS
         timed_out = (not success) and self.time >= self.time_limit
         self._render()
