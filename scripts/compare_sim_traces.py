@@ -4,11 +4,13 @@
     .venv/bin/python scripts/compare_sim_traces.py --old=/tmp/old
 
 In each tree (a fresh process of this venv's Python with that tree first on PYTHONPATH):
-- 12 episodes, 6 per town, of 20 cars and 50 walkers, up to 700 steps each, every third one with
-  a weaving, flooring driver instead of the expert (collisions, kerbs, replans): at every step the
-  ego car's state, distance, route index and command, the infraction onsets and shares, every
-  car's arc length and speed and every walker's arc length, offset, side and wait, the controls;
-  and each episode's log;
+- 18 episodes, 9 per town, up to 700 steps each: 6 of 20 cars and 50 walkers, then one with
+  neither, one with walkers only, one with cars only; every third one with a weaving, flooring
+  driver instead of the expert (collisions, kerbs, replans): at every step the ego car's state,
+  distance, route index and command, the infraction onsets and shares, its contacts, every car's
+  piece, arc length, speed and junction hold, every walker's arc length, offset, side, wait,
+  direction and crossing, the controls; and each episode's log, compared bit for bit (the sign
+  of a zero too);
 - frames: 60 whole steps of 15 cars and 25 walkers per town, camera set (3 cameras, the centre
   one) and weather preset, hashed.
 
@@ -44,9 +46,9 @@ rows, logs = [], []
 for town_name in ("town1", "town2"):
     town = make_town(town_name)
     rng = np.random.default_rng(7)
-    for episode in range(6):
+    for episode, (cars, walkers) in enumerate([(20, 50)] * 6 + [(0, 0), (0, 50), (20, 0)]):
         route = random_route(town, rng, min_length=150.0)
-        sim = Simulation(town, route, 20, seed=int(rng.integers(2**31)), pedestrians=50)
+        sim = Simulation(town, route, cars, seed=int(rng.integers(2**31)), pedestrians=walkers)
         expert = ExpertAgent()
         expert.reset(sim)
         for k in range(700):
@@ -60,9 +62,11 @@ for town_name in ("town1", "town2"):
                 [s.x, s.y, s.yaw, s.speed, s.steer, sim.distance, sim.progress.index, sim.command,
                  *map(float, r.onsets.values()), *map(float, r.infractions.as_dict().values()),
                  r.infractions.opposite_share, r.infractions.sidewalk_share, float(r.done),
-                 sim.replans, sim.traffic.taken_from_ego],
-                sim.traffic.s, sim.traffic.speed, sim.walkers.s, sim.walkers.lateral,
-                sim.walkers.side, sim.walkers.waited, [steering, throttle],
+                 sim.replans, sim.traffic.taken_from_ego,
+                 *map(float, sim.collider.contacts.touching.values())],
+                sim.traffic.s, sim.traffic.speed, sim.traffic.piece, sim.traffic.holding,
+                sim.walkers.s, sim.walkers.lateral, sim.walkers.side, sim.walkers.waited,
+                sim.walkers.direction, sim.walkers.crossing, [steering, throttle],
             ]))
             if r.done:
                 break
@@ -117,11 +121,11 @@ def main() -> int:
             record(tree, Path(folder) / f"{k}.npy") for k, tree in enumerate((old, HERE))
         )
     print(f"trace values: {len(a)} old, {len(b)} new; logs and frame hashes: {len(a_text)} lines each")
-    if len(a) == len(b) and np.array_equal(a, b) and a_text == b_text:
+    if a.tobytes() == b.tobytes() and a_text == b_text:  # bit patterns: the sign of a zero too
         print("identical")
         return 0
     n = min(len(a), len(b))
-    differ = np.flatnonzero(a[:n] != b[:n])
+    differ = np.flatnonzero(a[:n].view(np.uint64) != b[:n].view(np.uint64))
     if len(differ) or len(a) != len(b):
         first = int(differ[0]) if len(differ) else n
         print(

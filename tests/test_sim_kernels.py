@@ -8,7 +8,7 @@ import pytest
 
 from lerobot_cil.sim import kernels
 from lerobot_cil.sim.agents import ExpertAgent
-from lerobot_cil.sim.collisions import BodyCollider
+from lerobot_cil.sim.collisions import PEDESTRIAN_RADIUS, BodyCollider
 from lerobot_cil.sim.expert import Expert
 from lerobot_cil.sim.tasks import random_route
 from lerobot_cil.sim.town import CELL, make_town
@@ -57,14 +57,14 @@ def test_traffic_gaps_match_a_check_of_every_car_against_everything(town):
         [centres[:10] + rng.normal(0.0, 5.0, size=(10, 2)), rng.uniform(-50, 300, (20, 2))]
     )
     # Where the ego car is about to be: on the path of a car that has it clear ahead otherwise.
-    clear = np.isinf(traffic._gaps(ego_discs, np.full(2, 1e6), walkers))
+    clear = np.isinf(traffic._plan(ego_discs, np.full(2, 1e6), walkers)[0])
     yielding, pushy = np.flatnonzero(clear & traffic.yields), np.flatnonzero(clear & ~traffic.yields)
     assert len(yielding) and len(pushy)
     for k in (int(yielding[0]), int(pushy[0])):
         ahead = traffic.paths.pose(traffic.piece[k : k + 1], traffic.s[k : k + 1] + 9.0)[0][0]
-        gaps = traffic._gaps(ego_discs, ahead, walkers)
+        gaps = traffic._plan(ego_discs, ahead, walkers)[0]
         assert np.isfinite(gaps[k]) == bool(traffic.yields[k])  # only a yielding driver leaves it room
-    gaps = traffic._gaps(ego_discs, ahead, walkers)
+    gaps = traffic._plan(ego_discs, ahead, walkers)[0]
     assert np.isfinite(gaps).any() and not np.isfinite(gaps).all()  # something in the way of some cars only
     for i in range(len(traffic)):
         piece, along = int(traffic.piece[i]), float(traffic.s[i])
@@ -212,9 +212,9 @@ def test_one_call_for_the_bodys_push_is_the_penetration_check_where_the_poses_ar
         poses = np.column_stack([start + steps, yaw + rng.normal(0.0, 0.02, 5)])
         cars = (poses[-1, :2] + rng.normal(0.0, 3.0, (3, 2)))[:, None] + rng.normal(0.0, 1.0, (3, 3, 2))
         walkers = poses[-1, :2] + rng.normal(0.0, 2.0, (4, 2))
-        clear, k, car, walker = kernels.body_push(
+        clear, k, static, car, walker = kernels.body_push(
             poses, np.cos(poses[:, 2]), np.sin(poses[:, 2]), collider.discs, cars.reshape(-1, 2),
-            2 * collider.radius, walkers, collider.radius + 0.3, collider.reach, town.origin, 1.0 / CELL,
+            2 * collider.radius, walkers, collider.radius + PEDESTRIAN_RADIUS, collider.reach, town.origin, 1.0 / CELL,
             clear_cells, CELL,
         )  # fmt: skip
         pen = collider.penetration(poses, cars, walkers)
@@ -226,6 +226,7 @@ def test_one_call_for_the_bodys_push_is_the_penetration_check_where_the_poses_ar
             continue
         assert not pen.static.any() and not pen.off_map.any()
         assert k == kernels.first_deeper(pen.static, pen.vehicle, pen.pedestrian, CELL)
+        assert not static
         if k >= 0:
             assert car == (pen.vehicle[k + 1] > pen.vehicle[0] + 1e-9)
             assert walker == (pen.pedestrian[k + 1] > pen.pedestrian[0] + 1e-9)
@@ -240,28 +241,31 @@ def test_the_traffic_s_poses_come_with_their_body_discs(town):
     got = kernels.path_poses_discs(*traffic.paths.arrays, traffic.piece, traffic.s, _DISC_OFFSETS)
     assert np.array_equal(got[0], position) and np.array_equal(got[1], heading)
     assert np.array_equal(got[2], kernels.disc_centres(position, heading, _DISC_OFFSETS))
-    for _ in range(60):  # the move reports whether a car went past the end of its piece
+    outcomes = set()
+    for _ in range(80):  # the move reports whether a car went past the end of its piece
         speed, s = traffic.speed.copy(), traffic.s.copy()
-        _, target, remaining, approaching, _ = traffic._plan(
+        gaps, target, remaining, approaching, _ = traffic._plan(
             np.full((3, 2), 1e6), np.full(2, 1e6), np.zeros((0, 2))
         )
         past = kernels.traffic_move(
-            target, remaining, approaching, traffic.holding, speed, s, np.full(len(s), np.inf), 0.5, 0.3,
-            traffic.paths.length, traffic.piece,
+            target, remaining, approaching, traffic.holding, speed, s, gaps, 0.5, 0.3, traffic.paths.length,
+            traffic.piece,
         )  # fmt: skip
         assert past == bool((s > traffic.paths.length[traffic.piece]).any())
+        outcomes.add(past)
         traffic.step(0.5, np.full((3, 2), 1e6), np.full(2, 1e6))
+    assert outcomes == {True, False}
 
 
-def _may_cross_in_numpy(walker, vehicles, headings, speeds):
+def _may_cross_in_numpy(walker, vehicles, headings, speeds, margin=7.0, reaction=1.0, deceleration=3.0):
     """Pedestrians' gap acceptance as it was written in numpy before its compiled loop."""
     if not len(vehicles):
         return True
     rel = walker - vehicles
     distance = np.linalg.norm(rel, axis=1)
     coming = (rel * headings).sum(axis=1) > 0.3 * distance
-    needed = 7.0 + 1.0 * speeds + speeds**2 / (2 * 3.0)
-    return not bool((coming & (distance < needed)).any() or (distance < 7.0).any())
+    needed = margin + reaction * speeds + speeds**2 / (2 * deceleration)
+    return not bool((coming & (distance < needed)).any() or (distance < margin).any())
 
 
 def test_a_walker_may_cross_by_the_numpy_gap_rule():
@@ -273,10 +277,143 @@ def test_a_walker_may_cross_by_the_numpy_gap_rule():
         angle = rng.uniform(-np.pi, np.pi, n)
         headings = np.column_stack([np.cos(angle), np.sin(angle)])
         walker = rng.uniform(-5.0, 5.0, 2)
-        want = _may_cross_in_numpy(walker, vehicles, headings, speeds)
-        assert kernels.may_cross(walker[0], walker[1], vehicles, headings, speeds, 7.0, 1.0, 3.0) == want
+        want = _may_cross_in_numpy(walker, vehicles, headings, speeds, 7.3, 1.2, 2.7)
+        assert kernels.may_cross(walker[0], walker[1], vehicles, headings, speeds, 7.3, 1.2, 2.7) == want
         outcomes.add(want)
     assert outcomes == {True, False}
+
+
+def _walkers_step_as_before(walkers, dt, vehicles, headings, speeds, bodies, body_speeds):
+    """`Pedestrians.step` as it was before its one compiled call: the crossing stride, the draws,
+    the numpy gap rule, the sidewalk stride, the positions computed afresh."""
+    from lerobot_cil.sim import pedestrians as p
+
+    here = walkers.positions()
+    arrived = kernels.walkers_cross(
+        here, walkers._centre, walkers._normal, walkers.lateral, walkers.side, walkers.speed, walkers.crossing,
+        walkers.waited, bodies, body_speeds, dt, p.SIDEWALK_OFFSET, p.MOVING, p.BODY_CLEARANCE**2,
+        p.KEEP_OFF**2, p.TURN_BACK_S,
+    )  # fmt: skip
+    draws = walkers.rng.random(len(walkers))
+    for k in kernels.walkers_starting(walkers.crossing, arrived, draws, p.CROSS_RATE * dt):
+        args = (p.GAP_MARGIN, p.REACTION_TIME, p.ACCEPTED_DECELERATION)
+        if _may_cross_in_numpy(here[k], vehicles, headings, speeds, *args):
+            walkers.crossing[k] = True
+    kernels.walkers_walk(
+        walkers.s, walkers.direction, walkers.speed, walkers.crossing, arrived, dt, p.JUNCTION_CLEARANCE,
+        walkers._high,
+    )  # fmt: skip
+    walkers._positions = None
+    walkers.positions()
+
+
+def test_the_walkers_one_call_steps_them_as_their_separate_loops_did(town, monkeypatch):
+    from lerobot_cil.sim import pedestrians
+
+    # Constants unlike one another, so that arguments passed in the wrong places show; crossings often.
+    for name, value in (("GAP_MARGIN", 6.3), ("REACTION_TIME", 1.4), ("ACCEPTED_DECELERATION", 2.6)):
+        monkeypatch.setattr(pedestrians, name, value)
+    monkeypatch.setattr(pedestrians, "CROSS_RATE", 1.5)
+    new, old = (pedestrians.Pedestrians(town, 40, np.random.default_rng(16)) for _ in range(2))
+    traffic_rng = np.random.default_rng(17)
+    crossed = held = 0
+    for step in range(300):
+        if step % 50 < 10:  # now and then no vehicle at all
+            vehicles, headings, speeds = np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        else:
+            vehicles = old.positions()[traffic_rng.integers(0, 40, 8)] + traffic_rng.normal(0.0, 6.0, (8, 2))
+            angle = traffic_rng.uniform(-np.pi, np.pi, 8)
+            headings = np.column_stack([np.cos(angle), np.sin(angle)])
+            speeds = traffic_rng.uniform(0.0, 8.0, 8) * (traffic_rng.random(8) < 0.7)  # some stopped
+        bodies = (vehicles[:, None] + _DISC_OFFSETS[None, :, None] * headings[:, None]).reshape(-1, 2)
+        body_speeds = np.repeat(speeds, 3)
+        was_crossing = new.crossing.copy()
+        new.step(0.1, vehicles, headings, speeds, bodies, body_speeds)
+        _walkers_step_as_before(old, 0.1, vehicles, headings, speeds, bodies, body_speeds)
+        for name in (
+            "s",
+            "lateral",
+            "side",
+            "direction",
+            "crossing",
+            "waited",
+            "_positions",
+            "_centre",
+            "_normal",
+        ):
+            assert np.array_equal(getattr(new, name), getattr(old, name)), (step, name)
+        crossed += int((was_crossing & ~new.crossing).sum())
+        held += int((new.waited > 0).sum())
+    assert crossed > 10 and held > 0
+    with pytest.raises(ValueError, match="8 vehicles with 8 headings and 7 speeds"):
+        new.step(0.1, vehicles, headings, speeds[:7], bodies, body_speeds)
+
+
+def _resolve_as_before(collider, current, candidates, cars, walkers):
+    """`BodyCollider.resolve`'s outcome (without the contacts) as it was before its one call."""
+    poses = np.empty((len(candidates) + 1, 3))
+    poses[0] = current.x, current.y, current.yaw
+    poses[1:] = candidates[:, :3]
+    pen = collider.penetration(poses, cars, walkers)
+    k = kernels.first_deeper(pen.static, pen.vehicle, pen.pedestrian, CELL)
+    blocked = dict.fromkeys(("static", "vehicle", "pedestrian"), False)
+    if k < 0:
+        return candidates[-1].tolist(), blocked, bool(pen.off_map[-1])
+    for name in blocked:
+        blocked[name] = bool(getattr(pen, name)[k + 1] > getattr(pen, name)[0] + 1e-9)
+    x, y, yaw = candidates[k - 1, :3].tolist() if k > 0 else (current.x, current.y, current.yaw)
+    return [x, y, yaw, 0.0, float(candidates[-1, 4])], blocked, bool(pen.off_map[k])
+
+
+def test_the_bodys_one_call_resolves_a_move_as_the_whole_check_did(town):
+    from lerobot_cil.sim.town import OBSTACLE
+    from lerobot_cil.sim.vehicle import Vehicle, VehicleState
+
+    rng = np.random.default_rng(18)
+    rows, cols = np.nonzero(town.cls == OBSTACLE)
+    seen = {"clear": 0, "static": 0, "vehicle": 0, "pedestrian": 0, "off_map": 0}
+    for case in range(600):
+        if case % 3 == 0:  # near an obstacle cell
+            i = int(rng.integers(len(rows)))
+            start = town.origin + (np.array([cols[i], rows[i]]) + 0.5) * CELL + rng.normal(0.0, 2.5, 2)
+        elif case % 3 == 1:  # near the map's edge
+            start = town.origin + rng.uniform(-1.0, 3.0, 2)
+        else:  # anywhere, with road users around
+            start = town.origin + rng.uniform(0.0, 1.0, 2) * np.array(town.shape[::-1]) * CELL
+        car = Vehicle(VehicleState(*start, rng.uniform(-np.pi, np.pi), rng.uniform(0.0, 12.0)))
+        candidates = car.substep_rows(rng.uniform(-1, 1), rng.uniform(-1, 1), 0.1)
+        n_cars, n_walkers = int(rng.integers(0, 3)), int(rng.integers(0, 3))
+        cars = (candidates[-1, :2] + rng.normal(0.0, 2.5, (n_cars, 2)))[:, None] + rng.normal(
+            0.0, 1.0, (n_cars, 3, 2)
+        )
+        walkers = candidates[-1, :2] + rng.normal(0.0, 1.5, (n_walkers, 2))
+        want_end, want_blocked, want_off_map = _resolve_as_before(
+            BodyCollider(town, VehicleParams()), car.state, candidates, cars, walkers
+        )
+        end, blocked, off_map = BodyCollider(town, VehicleParams()).resolve(
+            car.state, candidates, cars, walkers
+        )
+        got = ([end.x, end.y, end.yaw, end.speed, end.steer], blocked, off_map)
+        assert got == (want_end, want_blocked, want_off_map), case
+        seen["clear"] += not any(blocked.values()) and not off_map
+        seen["off_map"] += off_map
+        for name, value in blocked.items():
+            seen[name] += value
+    assert min(seen.values()) > 5, seen
+
+
+def test_the_ego_heading_follows_a_state_set_from_outside(town):
+    from lerobot_cil.sim.vehicle import VehicleState
+
+    sim = Simulation(town, random_route(town, np.random.default_rng(19), min_length=80.0), 0, 0, 0)
+    for _ in range(5):
+        sim.step(0.2, 0.5)
+        assert np.array_equal(sim._ego_heading(), sim.ego.state.heading)
+    sim.ego.state = VehicleState(sim.ego.state.x, sim.ego.state.y, 1.25)
+    assert np.array_equal(sim._ego_heading(), [np.cos(1.25), np.sin(1.25)])
+    sim.ego.state.yaw = -0.0  # in place, even to a zero of the other sign
+    assert np.array_equal(sim._ego_heading(), sim.ego.state.heading)
+    assert math.copysign(1.0, sim._ego_heading()[1]) == -1.0
 
 
 def test_the_experts_one_call_is_its_progress_its_pursuit_point_and_its_speed(town):
@@ -328,7 +465,7 @@ def test_clear_between_is_numpys_nearest_distance_over_the_stretch(town):
 
 
 def _expert_speed_in_numpy(expert, s, obstacles, walkers):
-    """The curve and path-ahead part of `Expert.target_speed` as it was in numpy."""
+    """The curve and path-ahead part of the expert's target speed as it was in numpy."""
     p, path = expert.params, expert.route.path
     i0, i1 = path.s.searchsorted(s, side="left"), path.s.searchsorted(s + 30.0, side="right")
     target = (
@@ -364,7 +501,11 @@ def test_the_experts_target_speed_is_the_numpy_rule(town):
             [route.path.points[at], ahead + rng.normal(0.0, 2.0, size=(int(rng.integers(0, 4)), 2))]
         )
         walkers = np.concatenate([ahead + rng.normal(0.0, 3.0, (2, 2)), rng.uniform(-50, 300, (5, 2))])
-        got = expert.target_speed(float(s), obstacles, frozenset(), walkers)
+        p = expert.params
+        got = kernels.expert_speed(
+            route.path.s, route.path.points, expert._braking, float(s), obstacles, walkers, p.cruise,
+            p.comfort_brake, p.stop_gap, 2.4**2, 2.6**2,
+        )  # fmt: skip
         want = _expert_speed_in_numpy(expert, float(s), obstacles, walkers)
         assert got == want  # the same float64 operations in the same order
         checked += 1

@@ -92,11 +92,6 @@ class BodyCollider:
     def _static(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Body samples on obstacle cells and whether any sample is off the map, per pose."""
         town = self.town
-        none = np.zeros(len(poses))
-        if kernels.cells_clear(
-            poses[:, 0], poses[:, 1], town.origin, 1.0 / CELL, town.clear_of_obstacles(self.reach)
-        ):
-            return none, none.astype(bool)  # every body is clear of obstacles and of the map's edge
         points = self._points(poses)
         ij = np.floor((points - town.origin) / CELL).astype(np.int64)
         cols, rows = ij[..., 0], ij[..., 1]
@@ -126,21 +121,19 @@ class BodyCollider:
         poses = np.empty((len(candidates) + 1, 3))
         poses[0] = current.x, current.y, current.yaw
         poses[1:] = candidates[:, :3]
+        town, off_map = self.town, False
         blocked = dict.fromkeys(CATEGORIES, False)
-        town = self.town
         # Where every pose is clear of obstacles and of the map's edge (nearly always), one call.
-        clear, k, blocked["vehicle"], blocked["pedestrian"] = kernels.body_push(
+        clear, k, blocked["static"], blocked["vehicle"], blocked["pedestrian"] = kernels.body_push(
             poses, np.cos(poses[:, 2]), np.sin(poses[:, 2]), self.discs, cars.reshape(-1, 2), 2 * self.radius,
             walkers.reshape(-1, 2), self.radius + PEDESTRIAN_RADIUS, self.reach, town.origin, 1.0 / CELL,
             town.clear_of_obstacles(self.reach), CELL,
         )  # fmt: skip
-        off_map = False
         if not clear:
             pen = self.penetration(poses, cars, walkers)
-            k = kernels.first_deeper(pen.static, pen.vehicle, pen.pedestrian, CELL)  # the one that pushes in
-            if k >= 0:
-                for name in CATEGORIES:
-                    blocked[name] = bool(getattr(pen, name)[k + 1] > getattr(pen, name)[0] + 1e-9)
+            k, blocked["static"], blocked["vehicle"], blocked["pedestrian"] = kernels.first_push(
+                pen.static, pen.vehicle, pen.pedestrian, CELL
+            )  # the candidate that pushes in, and into what
             off_map = bool(pen.off_map[k if k >= 0 else -1])
         if k < 0:
             end = VehicleState(*candidates[-1].tolist())

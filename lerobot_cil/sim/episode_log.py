@@ -4,8 +4,6 @@ benchmark writes these into every episode record, so a figure can be traced to t
 the traffic that produced it.
 """
 
-from functools import cache
-
 import numpy as np
 
 from lerobot_cil.contract import COMMAND_NAMES, FOLLOW
@@ -27,13 +25,15 @@ def _roads_out(town: Town, node: int) -> list[tuple[int, np.ndarray]]:
     return roads
 
 
-@cache
-def _junctions(town: Town) -> tuple[np.ndarray, np.ndarray, dict[int, list[tuple[int, np.ndarray]]]]:
-    """The intersections of a town, their centres and `_roads_out` of each (built once per town:
-    it was a millisecond of every episode's start)."""
-    nodes = np.array([v for v in range(len(town.nodes)) if town.is_intersection(v)])
-    centres = town.nodes[nodes] if len(nodes) else np.zeros((0, 2))
-    return nodes, centres, {int(v): _roads_out(town, int(v)) for v in nodes}
+def _junctions(town: Town) -> tuple[np.ndarray, np.ndarray, dict[int, tuple[tuple[int, np.ndarray], ...]]]:
+    """The intersections of a town, their centres and `_roads_out` of each; built once per town (it
+    was a millisecond of every episode's start), shared by its episode logs, which only read them."""
+    cache = town.__dict__
+    if "_junction_roads" not in cache:
+        nodes = np.array([v for v in range(len(town.nodes)) if town.is_intersection(v)])
+        centres = town.nodes[nodes] if len(nodes) else np.zeros((0, 2))
+        cache["_junction_roads"] = nodes, centres, {int(v): tuple(_roads_out(town, int(v))) for v in nodes}
+    return cache["_junction_roads"]
 
 
 class EpisodeLog:

@@ -54,20 +54,6 @@ class Expert:
                 return node, s_enter, s_exit
         return None
 
-    def target_speed(
-        self, s: float, obstacles: np.ndarray, busy_nodes=frozenset(), walkers: np.ndarray | None = None
-    ) -> float:
-        p, path = self.params, self.route.path
-        # Slow down in time for curves ahead; keep behind vehicles on the path ahead (within 2.4 m
-        # of it) and walkers on the road near it (2.6 m). Only what is ahead of the front bumper
-        # (2.25 m) counts: something beside the car is passing, and waiting for it would deadlock.
-        # Walkers on the sidewalk are 3 m from the lane centre, outside the margin.
-        target = kernels.expert_speed(
-            path.s, path.points, self._braking, float(s), _points(obstacles), _points(walkers), p.cruise,
-            p.comfort_brake, p.stop_gap, *_MARGINS2,
-        )  # fmt: skip
-        return self._wait_at_junction(s, target, busy_nodes)
-
     def _wait_at_junction(self, s: float, target: float, busy_nodes) -> float:
         """Wait before an intersection another car is crossing."""
         junction = self.next_intersection(s)
@@ -85,12 +71,16 @@ class Expert:
         """(steering, throttle) in the contract's ranges; `obstacles`: other cars' centres (n, 2),
         `busy_nodes`: intersections other cars are crossing, `walkers`: pedestrians (m, 2)."""
         p, state, path = self.params, vehicle.state, self.route.path
-        # Where it is on the route (as `Progress.update`), the pure-pursuit target and the speed
-        # for what is ahead (as `target_speed`), in one compiled call.
+        # In one compiled call: where it is on the route (as `Progress.update`), the pure-pursuit
+        # target, and the speed for the curves and for what is on its path ahead. Slow down in
+        # time for curves; keep behind vehicles on the path ahead (within 2.4 m of it) and walkers
+        # on the road near it (2.6 m). Only what is ahead of the front bumper (2.25 m) counts:
+        # something beside the car is passing, and waiting for it would deadlock. Walkers on the
+        # sidewalk are 3 m from the lane centre, outside the margin.
         self.progress.index, s, dx, dy, target = kernels.expert_pursuit(
-            path.s, path.points, path.tangents, self._braking, self.progress.index, state.x, state.y,
-            state.speed, _points(obstacles), _points(walkers), p.lookahead_min, p.lookahead_gain, p.cruise,
-            p.comfort_brake, p.stop_gap, *_MARGINS2,
+            path.s, path.points, path.tangents, self._braking, self.progress.index, float(state.x),
+            float(state.y), float(state.speed), _points(obstacles), _points(walkers), p.lookahead_min,
+            p.lookahead_gain, p.cruise, p.comfort_brake, p.stop_gap, *_MARGINS2,
         )  # fmt: skip
         alpha = math.atan2(dy, dx) - state.yaw
         alpha = (alpha + math.pi) % (2 * math.pi) - math.pi

@@ -3,7 +3,7 @@ compiles them in about 15 s).
 
 Traffic, walkers, the expert and the ego car's checks handle a few dozen agents, so a numpy
 expression over them costs its call overhead, not its arithmetic: the step made some 480 Python
-and numpy calls (about 215 with these loops). The renderer's read-back (`camera_frames`) is here
+and numpy calls (about 180 with these loops). The renderer's read-back (`camera_frames`) is here
 too: one pass over the frame instead of numpy's four.
 These loops do the same float64 arithmetic with the same comparisons, in the same order except
 for a few sums and two-term dot products (numpy sums pairwise and its matmul may fuse multiply-adds)
@@ -117,7 +117,7 @@ def traffic_gaps(
     key, seg_s, points, delta, span, direction, length, last_segment,
     piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length,
 ):  # fmt: skip
-    """Free distance ahead of every car's front bumper (see `Traffic._gaps`). `obstacles`: the
+    """Free distance ahead of every car's front bumper (see `Traffic._plan`). `obstacles`: the
     cars' centres first (a car skips itself), the ego car's `ahead` point last (only yielding
     drivers keep clear of it)."""
     n, m, k_count = len(piece), len(obstacles), len(look_ahead)
@@ -198,13 +198,13 @@ def walkers_cross(
 @njit(cache=True)
 def walkers_step(
     key, seg_s, points, delta, span, direction, length, last_segment,
-    edge, s, lateral, side, speed, heading, crossing, waited, high, here, centre, normal, draws,
+    edge, s, lateral, side, speed, walk_sign, crossing, waited, high, here, centre, normal, draws,
     vehicles, headings, speeds, bodies, body_speeds, dt, offset, moving_speed, body_clearance2,
     keep_off2, turn_back_s, chance, gap_margin, reaction_time, deceleration, low,
 ):  # fmt: skip
     """One step of every walker (see `Pedestrians.step`), in place: the crossing ones stride
     (`walkers_cross`), those that draw a crossing start one where `may_cross`, the others walk
-    on (`walkers_walk`, `heading` their direction along the path). `here`, `centre`, `normal`:
+    on (`walkers_walk`, `walk_sign` +1 or -1 along the path). `here`, `centre`, `normal`:
     `beside_paths` before the step; returns it after."""
     arrived = walkers_cross(
         here, centre, normal, lateral, side, speed, crossing, waited, bodies, body_speeds,
@@ -215,7 +215,7 @@ def walkers_step(
             here[k, 0], here[k, 1], vehicles, headings, speeds, gap_margin, reaction_time, deceleration
         ):
             crossing[k] = True
-    walkers_walk(s, heading, speed, crossing, arrived, dt, low, high)
+    walkers_walk(s, walk_sign, speed, crossing, arrived, dt, low, high)
     return beside_paths(key, seg_s, points, delta, span, direction, length, last_segment, edge, s, lateral)
 
 
@@ -300,23 +300,36 @@ def first_deeper(static, vehicle, pedestrian, cell):
 
 
 @njit(cache=True)
+def first_push(static, vehicle, pedestrian, cell):
+    """`first_deeper` of the candidate poses, and whether that pose is deeper than pose 0 (by more
+    than 1e-9) in obstacle cells, in cars and in walkers: (k, static, vehicle, pedestrian)."""
+    k = first_deeper(static, vehicle, pedestrian, cell)
+    if k < 0:
+        return k, False, False, False
+    return (
+        k,
+        static[k + 1] > static[0] + 1e-9,
+        vehicle[k + 1] > vehicle[0] + 1e-9,
+        pedestrian[k + 1] > pedestrian[0] + 1e-9,
+    )
+
+
+@njit(cache=True)
 def body_push(
     poses, cos, sin, offsets, cars, car_contact, walkers, walker_contact, reach, origin, inverse_cell,
     clear, cell,
 ):  # fmt: skip
-    """`BodyCollider.resolve`'s checks in one call, where every pose is clear of obstacles and of the
-    map's edge (`cells_clear` on `clear`; else `clear` is False and nothing else is computed):
-    `first_deeper` of the poses' overlaps with `cars` and `walkers` (w, 2), and whether
-    that pose pushes deeper into a car (`cars`: their disc centres, (m, 2)) and into a walker
-    than pose 0."""
+    """`BodyCollider.resolve`'s check in one call where every pose is clear of obstacles and of the
+    map's edge (`cells_clear` on `clear`), so that only the other road users can be touched:
+    (True, `first_push` of the poses' overlaps with `cars` (their disc centres, (m, 2)) and
+    `walkers` (w, 2)). Where some pose is not clear: (False, -1, False, False, False), and the
+    caller checks the obstacle cells too."""
     if not cells_clear(poses[:, 0], poses[:, 1], origin, inverse_cell, clear):
-        return False, -1, False, False
+        return False, -1, False, False, False
     vehicle = disc_overlap(poses, cos, sin, offsets, cars, car_contact, reach)
     pedestrian = disc_overlap(poses, cos, sin, offsets, walkers, walker_contact, reach)
-    k = first_deeper(np.zeros(len(poses)), vehicle, pedestrian, cell)
-    if k < 0:
-        return True, k, False, False
-    return True, k, vehicle[k + 1] > vehicle[0] + 1e-9, pedestrian[k + 1] > pedestrian[0] + 1e-9
+    k, static, car, walker = first_push(np.zeros(len(poses)), vehicle, pedestrian, cell)
+    return True, k, static, car, walker
 
 
 @njit(cache=True)
@@ -361,7 +374,7 @@ def expert_speed(
     walker_margin2,
 ):  # fmt: skip
     """The expert's target speed at arc length `s` for the curves and for what is on its path
-    ahead (see `Expert.target_speed`; the intersections are its caller's)."""
+    ahead (see `Expert.act`; the intersections are its caller's)."""
     i0, i1 = np.searchsorted(path_s, s, side="left"), np.searchsorted(path_s, s + 30.0, side="right")
     if i1 > i0:
         lowest = braking[i0]
@@ -394,7 +407,7 @@ def expert_pursuit(
     (x, y) (`Progress.update` from `index`), the arc length there, the offset (dx, dy) from the car
     to the pure-pursuit target point (beyond the goal on the last direction) and `expert_speed`."""
     n = len(path_s)
-    index = nearest_point(points, max(0, index - 10), min(n, index + 80), x, y)
+    index = route_index(points, index, x, y)
     s = path_s[index]
     lookahead = max(lookahead_min, lookahead_gain * speed + 2.0)
     px, py, _, _ = path_at(path_s, points, tangents, s + lookahead)
@@ -463,7 +476,10 @@ def traffic_plan(
     """`traffic_gaps` (the obstacles: the cars' centres, the ego car's discs, the walkers, and the
     point `ego_ahead` last), then `traffic_targets`, in one call: (gaps, target, remaining,
     approaching, asks)."""
-    obstacles = np.concatenate((centres, ego_discs, walkers, ego_ahead.reshape(1, 2)))
+    a, b, c = len(centres), len(centres) + len(ego_discs), len(centres) + len(ego_discs) + len(walkers)
+    obstacles = np.empty((c + 1, 2))
+    obstacles[:a], obstacles[a:b], obstacles[b:c] = centres, ego_discs, walkers
+    obstacles[c, 0], obstacles[c, 1] = ego_ahead[0], ego_ahead[1]
     gaps = traffic_gaps(
         key, seg_s, points, delta, span, direction, length, last_segment,
         piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length,
@@ -544,6 +560,13 @@ def bicycle_substeps(
         out[k, 0], out[k, 1] = rx + back * math.cos(yaw), ry + back * math.sin(yaw)
         out[k, 2], out[k, 3], out[k, 4] = (yaw + math.pi) % (2 * math.pi) - math.pi, speed, steer
     return out
+
+
+@njit(cache=True)
+def route_index(points, index, x, y):
+    """`Progress.update`: the route point nearest (x, y) from 10 behind the last one (`index`) to
+    80 ahead of it."""
+    return nearest_point(points, max(0, index - 10), min(len(points), index + 80), x, y)
 
 
 @njit(cache=True)

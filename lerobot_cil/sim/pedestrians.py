@@ -76,7 +76,8 @@ class Pedestrians:
         return len(self.edge)
 
     def positions(self) -> np.ndarray:
-        """(n, 2) positions of every walker; computed once per step."""
+        """(n, 2) positions of every walker; computed once per step (by `step`, with the centre line
+        and normal under each walker). Whoever moves a walker otherwise sets `_positions` to None."""
         if self._positions is None:
             self._positions, self._centre, self._normal = kernels.beside_paths(
                 *self.paths.arrays, self.edge, self.s, self.lateral
@@ -97,16 +98,22 @@ class Pedestrians:
         the speed of the vehicle each disc belongs to."""
         if not len(self):
             return
+        vehicles = np.ascontiguousarray(vehicles, dtype=np.float64).reshape(-1, 2)
+        headings = np.ascontiguousarray(headings, dtype=np.float64).reshape(-1, 2)
+        speeds, body_speeds = np.asarray(speeds, dtype=np.float64), np.asarray(body_speeds, dtype=np.float64)
+        bodies = np.ascontiguousarray(bodies, dtype=np.float64).reshape(-1, 2)
+        if not len(vehicles) == len(headings) == len(speeds) or len(bodies) != len(body_speeds):
+            raise ValueError(
+                f"{len(vehicles)} vehicles with {len(headings)} headings and {len(speeds)} speeds, "
+                f"{len(bodies)} body discs with {len(body_speeds)} speeds: each needs one of each"
+            )
         # Crossing walkers move towards the far sidewalk unless a vehicle is in the way; the others
         # walk along the sidewalk, turning back before the junctions, and now and then decide to cross.
         here = self.positions()  # also the centre line and normal under each walker
         self._positions, self._centre, self._normal = kernels.walkers_step(
             *self.paths.arrays, self.edge, self.s, self.lateral, self.side, self.speed, self.direction,
             self.crossing, self.waited, self._high, here, self._centre, self._normal,
-            self.rng.random(len(self)), np.ascontiguousarray(vehicles, dtype=np.float64).reshape(-1, 2),
-            np.ascontiguousarray(headings, dtype=np.float64).reshape(-1, 2),
-            np.asarray(speeds, dtype=np.float64), np.ascontiguousarray(bodies, dtype=np.float64).reshape(-1, 2),
-            np.asarray(body_speeds, dtype=np.float64), dt, SIDEWALK_OFFSET, MOVING, BODY_CLEARANCE**2,
+            self.rng.random(len(self)), vehicles, headings, speeds, bodies, body_speeds, dt, SIDEWALK_OFFSET, MOVING, BODY_CLEARANCE**2,
             KEEP_OFF**2, TURN_BACK_S, CROSS_RATE * dt, GAP_MARGIN, REACTION_TIME, ACCEPTED_DECELERATION,
             JUNCTION_CLEARANCE,
         )  # fmt: skip

@@ -153,9 +153,9 @@ class Progress:
         self.index = 0
 
     def update(self, position: np.ndarray) -> float:
-        pts = self.route.path.points
-        lo, hi = max(0, self.index - 10), min(len(pts), self.index + 80)
-        self.index = kernels.nearest_point(pts, lo, hi, float(position[0]), float(position[1]))
+        self.index = kernels.route_index(
+            self.route.path.points, self.index, float(position[0]), float(position[1])
+        )
         return float(self.route.path.s[self.index])
 
     @property

@@ -87,8 +87,7 @@ class Traffic:
         self.next_junction = np.array([v for _, v in roads], dtype=np.int64)  # the node each lane leads to
         self.holding = np.zeros(n, dtype=bool)  # whether a car holds that node
         self._at_junction = np.array([town.is_intersection(v) for v in range(len(town.nodes))])
-        self._poses: tuple[np.ndarray, np.ndarray] | None = None
-        self._circles: np.ndarray | None = None
+        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # see `_placed`
 
     def __len__(self) -> int:
         return len(self.roads)
@@ -101,12 +100,13 @@ class Traffic:
 
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Positions (n, 2) and unit headings (n, 2) of every car; computed once per step."""
-        if self._poses is None:  # with the body discs, which the step needs too
-            position, heading, self._circles = kernels.path_poses_discs(
-                *self.paths.arrays, self.piece, self.s, _DISC_OFFSETS
-            )
-            self._poses = position, heading
-        return self._poses
+        return self._placed()[:2]
+
+    def _placed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`poses` and `circles`, computed together once per step."""
+        if self._cache is None:
+            self._cache = kernels.path_poses_discs(*self.paths.arrays, self.piece, self.s, _DISC_OFFSETS)
+        return self._cache
 
     def yaws(self) -> np.ndarray:
         heading = self.poses()[1]
@@ -117,8 +117,7 @@ class Traffic:
 
     def circles(self) -> np.ndarray:
         """(cars, 3, 2) disc centres of every car's body, as for the ego car."""
-        self.poses()
-        return self._circles
+        return self._placed()[2]
 
     # --- intersections: one vehicle at a time, granted on request -----------------------------
 
@@ -143,19 +142,16 @@ class Traffic:
     # --- one step --------------------------------------------------------------------------------
 
     def _plan(self, ego_discs: np.ndarray, ego_ahead: np.ndarray, walkers: np.ndarray) -> tuple:
-        """`kernels.traffic_plan` of this step: (gaps, target, remaining, approaching, asks)."""
+        """`kernels.traffic_plan` of this step: (gaps, target, remaining, approaching, asks). The
+        gaps are the free distance ahead of every car's front bumper along its path: anything
+        within PATH_CLEARANCE of the path (other cars, walkers, the ego car; for yielding cars also
+        where the ego car is about to be) is kept clear of. What is beside a car is passing it."""
         return kernels.traffic_plan(
             *self.paths.arrays, self._slow, self._at_junction, self.piece, self.s, self.next_piece,
             self.yields, self.speed, self.cruise, self.on_connector, self.holding, self.next_junction,
             self.centres(), ego_discs, walkers, ego_ahead, LOOK_AHEAD, _NEAR2, PATH_CLEARANCE**2,
             CAR.length / 2,
         )  # fmt: skip
-
-    def _gaps(self, ego_discs: np.ndarray, ego_ahead: np.ndarray, walkers: np.ndarray) -> np.ndarray:
-        """Free distance ahead of every car's front bumper along its path: anything within
-        PATH_CLEARANCE of the path (other cars, walkers, the ego car; for yielding cars also where
-        the ego car is about to be) is kept clear of. What is beside a car is passing it."""
-        return self._plan(ego_discs, ego_ahead, walkers)[0]
 
     def step(
         self,
@@ -180,7 +176,7 @@ class Traffic:
         ):  # fmt: skip
             for k in (self.s > self.paths.length[self.piece]).nonzero()[0]:
                 self._next_piece(int(k))
-        self._poses = self._circles = None
+        self._cache = None
 
     def _next_piece(self, k: int) -> None:
         while self.s[k] > self.paths.length[self.piece[k]]:

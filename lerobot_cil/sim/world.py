@@ -114,12 +114,10 @@ class Simulation:
         self.goal = self.route.goal.copy()  # stays put when the planner replans
         self.replans = 0
         self.counter = InfractionCounter(self.dt)
+        self._heading_yaw: float | None = None  # see `_ego_heading`
         self.log = EpisodeLog(self.town)
-        self.log.update(
-            self.ego.state.position, self.ego.state.heading, self.command, self.walkers.positions()
-        )
+        self.log.update(self.ego.state.position, self._ego_heading(), self.command, self.walkers.positions())
         self.frames: dict[str, np.ndarray] = {}
-        self._heading_yaw, self._heading = None, np.zeros(2)  # see `_ego_heading`
         self._render()
 
     @property
@@ -160,10 +158,11 @@ class Simulation:
         return self.other_centres(), self.busy_nodes(), self.walkers.positions()
 
     def _ego_heading(self) -> np.ndarray:
-        """`VehicleState.heading` of the ego car now, computed once per yaw: a step needs the heading
-        it ends with, and the next one starts with the same."""
+        """`VehicleState.heading` of the ego car now, computed once per yaw (the same float object:
+        a step needs the heading it ends with, and the next one starts with the same). Shared by
+        the calls of a step and the next: read it, never write it."""
         yaw = self.ego.state.yaw
-        if yaw != self._heading_yaw:
+        if yaw is not self._heading_yaw:
             self._heading_yaw, self._heading = yaw, self.ego.state.heading
         return self._heading
 
