@@ -547,3 +547,25 @@ def test_a_seed_drives_the_same_episode_as_before_the_compiled_loops(town_name):
             s = sim.ego.state
             marks.append((s.x, s.y, float(sim.traffic.s.sum()), float(sim.walkers.lateral.sum())))
     np.testing.assert_allclose(marks, BEFORE[town_name], atol=1e-6)
+
+
+def test_walkers_among_the_traffic_step_as_among_its_fleet(town):
+    from lerobot_cil.sim.pedestrians import Pedestrians
+
+    traffic = Traffic(town, 15, np.random.default_rng(20))
+    among, given = (Pedestrians(town, 30, np.random.default_rng(21)) for _ in range(2))
+    ego, heading, discs = (
+        np.array([60.0, 40.0]),
+        np.array([0.6, 0.8]),
+        np.array([[59.0, 39.0], [60.0, 40.0], [61.0, 41.0]]),
+    )
+    for _ in range(100):
+        traffic.step(0.1, discs, ego + heading, among.positions())
+        among.step_among(0.1, traffic, ego, heading, 3.5, discs)
+        cars, headings = traffic.poses()
+        given.step(
+            0.1, *kernels.fleet(cars, headings, traffic.speed, traffic.circles(), ego, heading, 3.5, discs)
+        )
+        assert np.array_equal(among.positions(), given.positions())
+        assert np.array_equal(among.crossing, given.crossing) and np.array_equal(among.waited, given.waited)
+    assert among.crossing.any() or (among.side != Pedestrians(town, 30, np.random.default_rng(21)).side).any()

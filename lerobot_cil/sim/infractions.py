@@ -11,7 +11,6 @@ centre line or resting against a wall counts once.
 
 import math
 from dataclasses import dataclass
-from functools import cache
 
 import numpy as np
 
@@ -55,14 +54,20 @@ _OFF_THE_ROAD = np.isin(np.arange(5), (SIDEWALK, OFFROAD, OBSTACLE))
 _OBSTACLE = np.isin(np.arange(5), (OBSTACLE,))
 
 
-@cache
+_OFFSETS: dict[tuple[float, float], np.ndarray] = {}  # by (length, width)
+
+
 def _body_offsets(params: VehicleParams) -> np.ndarray:
-    """Corners, centre and the midpoints of the sides in the car's frame (forward, left): (9, 2)."""
+    """Corners, centre and the midpoints of the sides in the car's frame (forward, left): (9, 2).
+    Kept by the body's size: a frozen dataclass hashes all its fields, a microsecond every step."""
     hl, hw = params.length / 2, params.width / 2
-    return np.array(
-        [(hl, -hw), (hl, hw), (-hl, -hw), (-hl, hw), (0, 0), (hl, 0), (-hl, 0), (0, -hw), (0, hw)],
-        dtype=float,
-    )
+    offsets = _OFFSETS.get((hl, hw))
+    if offsets is None:
+        offsets = _OFFSETS[(hl, hw)] = np.array(
+            [(hl, -hw), (hl, hw), (-hl, -hw), (-hl, hw), (0, 0), (hl, 0), (-hl, 0), (0, -hw), (0, hw)],
+            dtype=float,
+        )
+    return offsets
 
 
 def check(town: Town, vehicle: Vehicle, contacts: dict[str, bool] | None = None) -> Infractions:

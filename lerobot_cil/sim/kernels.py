@@ -220,6 +220,27 @@ def walkers_step(
 
 
 @njit(cache=True)
+def walkers_step_among(
+    key, seg_s, points, delta, span, direction, length, last_segment,
+    edge, s, lateral, side, speed, walk_sign, crossing, waited, high, here, centre, normal, draws,
+    cars, car_headings, car_speeds, circles, ego, ego_heading, ego_speed, ego_discs,
+    dt, offset, moving_speed, body_clearance2, keep_off2, turn_back_s, chance, gap_margin,
+    reaction_time, deceleration, low,
+):  # fmt: skip
+    """`walkers_step` among the traffic and the ego car: the vehicles they look at are the `fleet`
+    of the cars (their centres, unit headings, speeds, body discs (c, k, 2)) and the ego car."""
+    vehicles, headings, speeds, bodies, body_speeds = fleet(
+        cars, car_headings, car_speeds, circles, ego, ego_heading, ego_speed, ego_discs
+    )
+    return walkers_step(
+        key, seg_s, points, delta, span, direction, length, last_segment,
+        edge, s, lateral, side, speed, walk_sign, crossing, waited, high, here, centre, normal, draws,
+        vehicles, headings, speeds, bodies, body_speeds, dt, offset, moving_speed, body_clearance2,
+        keep_off2, turn_back_s, chance, gap_margin, reaction_time, deceleration, low,
+    )  # fmt: skip
+
+
+@njit(cache=True)
 def may_cross(x, y, vehicles, headings, speeds, gap_margin, reaction_time, deceleration):
     """Whether a walker at (x, y) may step onto the road: no vehicle (centres, unit headings,
     speeds) coming towards it within its stopping distance plus `gap_margin`, and none within

@@ -107,13 +107,28 @@ class Pedestrians:
                 f"{len(vehicles)} vehicles with {len(headings)} headings and {len(speeds)} speeds, "
                 f"{len(bodies)} body discs with {len(body_speeds)} speeds: each needs one of each"
             )
+        self._step(kernels.walkers_step, dt, vehicles, headings, speeds, bodies, body_speeds)
+
+    def step_among(
+        self, dt: float, traffic, ego: np.ndarray, ego_heading: np.ndarray, ego_speed: float, ego_discs
+    ) -> None:
+        """`step` among a `Traffic` and the ego car (its position, unit heading, speed and (3, 2)
+        body discs), in one compiled call that gathers them (`kernels.fleet`)."""
+        if not len(self):
+            return
+        cars, headings = traffic.poses()
+        self._step(
+            kernels.walkers_step_among, dt, cars, headings, traffic.speed, traffic.circles(), ego, ego_heading,
+            float(ego_speed), ego_discs,
+        )  # fmt: skip
+
+    def _step(self, kernel, dt: float, *vehicles) -> None:
         # Crossing walkers move towards the far sidewalk unless a vehicle is in the way; the others
         # walk along the sidewalk, turning back before the junctions, and now and then decide to cross.
         here = self.positions()  # also the centre line and normal under each walker
-        self._positions, self._centre, self._normal = kernels.walkers_step(
+        self._positions, self._centre, self._normal = kernel(
             *self.paths.arrays, self.edge, self.s, self.lateral, self.side, self.speed, self.direction,
-            self.crossing, self.waited, self._high, here, self._centre, self._normal,
-            self.rng.random(len(self)), vehicles, headings, speeds, bodies, body_speeds, dt, SIDEWALK_OFFSET, MOVING, BODY_CLEARANCE**2,
-            KEEP_OFF**2, TURN_BACK_S, CROSS_RATE * dt, GAP_MARGIN, REACTION_TIME, ACCEPTED_DECELERATION,
-            JUNCTION_CLEARANCE,
+            self.crossing, self.waited, self._high, here, self._centre, self._normal, self.rng.random(len(self)),
+            *vehicles, dt, SIDEWALK_OFFSET, MOVING, BODY_CLEARANCE**2, KEEP_OFF**2, TURN_BACK_S, CROSS_RATE * dt,
+            GAP_MARGIN, REACTION_TIME, ACCEPTED_DECELERATION, JUNCTION_CLEARANCE,
         )  # fmt: skip

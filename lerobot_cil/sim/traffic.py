@@ -113,7 +113,7 @@ class Traffic:
         return np.arctan2(heading[:, 1], heading[:, 0])
 
     def centres(self) -> np.ndarray:
-        return self.poses()[0]
+        return self._placed()[0]
 
     def circles(self) -> np.ndarray:
         """(cars, 3, 2) disc centres of every car's body, as for the ego car."""

@@ -232,20 +232,7 @@ class Simulation:
         discs = self.collider.discs_of(before, heading)
         ahead = before + heading * min(3.0, start.speed)  # where the ego car is about to be
         self.traffic.step(self.dt, discs, ahead, self.walkers.positions())
-        cars, headings = self.traffic.poses()
-        self.walkers.step(
-            self.dt,
-            *kernels.fleet(
-                cars,
-                headings,
-                self.traffic.speed,
-                self.traffic.circles(),
-                before,
-                heading,
-                start.speed,
-                discs,
-            ),
-        )
+        self.walkers.step_among(self.dt, self.traffic, before, heading, start.speed, discs)
         candidates = ego.substep_rows(steering, throttle, self.dt)
         ego.state, _, off_map = self.collider.resolve(
             ego.state, candidates, self.traffic.circles(), self.walkers.positions()
