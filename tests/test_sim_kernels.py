@@ -57,14 +57,17 @@ def test_traffic_gaps_match_a_check_of_every_car_against_everything(town):
         [centres[:10] + rng.normal(0.0, 5.0, size=(10, 2)), rng.uniform(-50, 300, (20, 2))]
     )
     # Where the ego car is about to be: on the path of a car that has it clear ahead otherwise.
-    clear = np.isinf(traffic._plan(ego_discs, np.full(2, 1e6), walkers)[0])
+    traffic._plan(ego_discs, np.full(2, 1e6), walkers)
+    clear = np.isinf(traffic._gaps)
     yielding, pushy = np.flatnonzero(clear & traffic.yields), np.flatnonzero(clear & ~traffic.yields)
     assert len(yielding) and len(pushy)
     for k in (int(yielding[0]), int(pushy[0])):
         ahead = traffic.paths.pose(traffic.piece[k : k + 1], traffic.s[k : k + 1] + 9.0)[0][0]
-        gaps = traffic._plan(ego_discs, ahead, walkers)[0]
+        traffic._plan(ego_discs, ahead, walkers)
+        gaps = traffic._gaps.copy()
         assert np.isfinite(gaps[k]) == bool(traffic.yields[k])  # only a yielding driver leaves it room
-    gaps = traffic._plan(ego_discs, ahead, walkers)[0]
+    traffic._plan(ego_discs, ahead, walkers)
+    gaps = traffic._gaps.copy()
     assert np.isfinite(gaps).any() and not np.isfinite(gaps).all()  # something in the way of some cars only
     for i in range(len(traffic)):
         piece, along = int(traffic.piece[i]), float(traffic.s[i])
@@ -241,20 +244,20 @@ def test_the_traffic_s_poses_come_with_their_body_discs(town):
     got = kernels.path_poses_discs(*traffic.paths.arrays, traffic.piece, traffic.s, _DISC_OFFSETS)
     assert np.array_equal(got[0], position) and np.array_equal(got[1], heading)
     assert np.array_equal(got[2], kernels.disc_centres(position, heading, _DISC_OFFSETS))
-    outcomes = set()
+    outcomes, asked = set(), 0
     for _ in range(80):  # the move reports whether a car went past the end of its piece
         speed, s = traffic.speed.copy(), traffic.s.copy()
-        gaps, target, remaining, approaching, _ = traffic._plan(
-            np.full((3, 2), 1e6), np.full(2, 1e6), np.zeros((0, 2))
-        )
+        asking = traffic._plan(np.full((3, 2), 1e6), np.full(2, 1e6), np.zeros((0, 2)))
+        assert asking == traffic._asks.sum()
+        asked += asking
         past = kernels.traffic_move(
-            target, remaining, approaching, traffic.holding, speed, s, gaps, 0.5, 0.3, traffic.paths.length,
-            traffic.piece,
+            traffic._target, traffic._remaining, traffic._approaching, traffic.holding, speed, s, traffic._gaps,
+            0.5, 0.3, traffic.paths.length, traffic.piece,
         )  # fmt: skip
         assert past == bool((s > traffic.paths.length[traffic.piece]).any())
         outcomes.add(past)
         traffic.step(0.5, np.full((3, 2), 1e6), np.full(2, 1e6))
-    assert outcomes == {True, False}
+    assert outcomes == {True, False} and asked > 0
 
 
 def _may_cross_in_numpy(walker, vehicles, headings, speeds, margin=7.0, reaction=1.0, deceleration=3.0):

@@ -115,13 +115,13 @@ def disc_centres(position, heading, offsets):
 @njit(cache=True)
 def traffic_gaps(
     key, seg_s, points, delta, span, direction, length, last_segment,
-    piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length,
+    piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length, gaps,
 ):  # fmt: skip
-    """Free distance ahead of every car's front bumper (see `Traffic._plan`). `obstacles`: the
-    cars' centres first (a car skips itself), the ego car's `ahead` point last (only yielding
-    drivers keep clear of it)."""
+    """Free distance ahead of every car's front bumper (see `Traffic._plan`), into `gaps`.
+    `obstacles`: the cars' centres first (a car skips itself), the ego car's `ahead` point last
+    (only yielding drivers keep clear of it)."""
     n, m, k_count = len(piece), len(obstacles), len(look_ahead)
-    gaps = np.full(n, np.inf)
+    gaps[:] = np.inf
     path = np.empty((k_count, 2))
     for i in range(n):
         ready = False
@@ -146,7 +146,6 @@ def traffic_gaps(
                 if ex * ex + ey * ey < clearance2:
                     gaps[i] = min(gaps[i], look_ahead[k] - half_length)
                     break
-    return gaps
 
 
 @njit(cache=True)
@@ -467,15 +466,15 @@ def body_ground(
 
 @njit(cache=True)
 def traffic_targets(
-    length, slow, at_junction, piece, s, speed, cruise, on_connector, holding, next_junction, gaps
-):
+    length, slow, at_junction, piece, s, speed, cruise, on_connector, holding, next_junction, gaps,
+    target, remaining, approaching, asks,
+):  # fmt: skip
     """Each car's target speed (cruise, slower on turns, short of what is in its way), the
     distance left on its piece, whether it approaches an intersection, and whether it asks for
-    that intersection now (close, nothing in between, not yet granted)."""
-    n = len(piece)
-    target, remaining = np.empty(n), np.empty(n)
-    approaching, asks = np.zeros(n, dtype=np.bool_), np.zeros(n, dtype=np.bool_)
-    for k in range(n):
+    that intersection now (close, nothing in between, not yet granted), into the last four
+    arrays; returns how many ask."""
+    count = 0
+    for k in range(len(piece)):
         target[k] = min(cruise[k] * (0.6 if slow[piece[k]] else 1.0), max(0.0, 0.8 * (gaps[k] - 2.5)))
         remaining[k] = length[piece[k]] - s[k]
         approaching[k] = not on_connector[k] and at_junction[next_junction[k]]
@@ -485,7 +484,8 @@ def traffic_targets(
             and remaining[k] <= speed[k] * speed[k] / 8.0 + 3.0
             and gaps[k] >= remaining[k]
         )
-    return target, remaining, approaching, asks
+        count += asks[k]
+    return count
 
 
 @njit(cache=True)
@@ -493,22 +493,23 @@ def traffic_plan(
     key, seg_s, points, delta, span, direction, length, last_segment, slow, at_junction,
     piece, s, next_piece, yields, speed, cruise, on_connector, holding, next_junction,
     centres, ego_discs, walkers, ego_ahead, look_ahead, near2, clearance2, half_length,
+    gaps, target, remaining, approaching, asks,
 ):  # fmt: skip
     """`traffic_gaps` (the obstacles: the cars' centres, the ego car's discs, the walkers, and the
-    point `ego_ahead` last), then `traffic_targets`, in one call: (gaps, target, remaining,
-    approaching, asks)."""
+    point `ego_ahead` last), then `traffic_targets`, in one call, into the last five arrays (the
+    caller's, so that nothing is allocated and handed back to Python); returns how many ask."""
     a, b, c = len(centres), len(centres) + len(ego_discs), len(centres) + len(ego_discs) + len(walkers)
     obstacles = np.empty((c + 1, 2))
     obstacles[:a], obstacles[a:b], obstacles[b:c] = centres, ego_discs, walkers
     obstacles[c, 0], obstacles[c, 1] = ego_ahead[0], ego_ahead[1]
-    gaps = traffic_gaps(
+    traffic_gaps(
         key, seg_s, points, delta, span, direction, length, last_segment,
-        piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length,
+        piece, s, next_piece, yields, centres, obstacles, look_ahead, near2, clearance2, half_length, gaps,
     )  # fmt: skip
-    target, remaining, approaching, asks = traffic_targets(
-        length, slow, at_junction, piece, s, speed, cruise, on_connector, holding, next_junction, gaps
-    )
-    return gaps, target, remaining, approaching, asks
+    return traffic_targets(
+        length, slow, at_junction, piece, s, speed, cruise, on_connector, holding, next_junction, gaps,
+        target, remaining, approaching, asks,
+    )  # fmt: skip
 
 
 @njit(cache=True)

@@ -88,6 +88,9 @@ class Traffic:
         self.holding = np.zeros(n, dtype=bool)  # whether a car holds that node
         self._at_junction = np.array([town.is_intersection(v) for v in range(len(town.nodes))])
         self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # see `_placed`
+        # Each step's plan (see `_plan`), written in place.
+        self._gaps, self._target, self._remaining = np.empty(n), np.empty(n), np.empty(n)
+        self._approaching, self._asks = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
 
     def __len__(self) -> int:
         return len(self.roads)
@@ -141,16 +144,17 @@ class Traffic:
 
     # --- one step --------------------------------------------------------------------------------
 
-    def _plan(self, ego_discs: np.ndarray, ego_ahead: np.ndarray, walkers: np.ndarray) -> tuple:
-        """`kernels.traffic_plan` of this step: (gaps, target, remaining, approaching, asks). The
-        gaps are the free distance ahead of every car's front bumper along its path: anything
-        within PATH_CLEARANCE of the path (other cars, walkers, the ego car; for yielding cars also
-        where the ego car is about to be) is kept clear of. What is beside a car is passing it."""
+    def _plan(self, ego_discs: np.ndarray, ego_ahead: np.ndarray, walkers: np.ndarray) -> int:
+        """`kernels.traffic_plan` of this step, into `_gaps`, `_target`, `_remaining`,
+        `_approaching` and `_asks`; returns how many cars ask for their intersection. The gaps are
+        the free distance ahead of every car's front bumper along its path: anything within
+        PATH_CLEARANCE of the path (other cars, walkers, the ego car; for yielding cars also where
+        the ego car is about to be) is kept clear of. What is beside a car is passing it."""
         return kernels.traffic_plan(
             *self.paths.arrays, self._slow, self._at_junction, self.piece, self.s, self.next_piece,
             self.yields, self.speed, self.cruise, self.on_connector, self.holding, self.next_junction,
             self.centres(), ego_discs, walkers, ego_ahead, LOOK_AHEAD, _NEAR2, PATH_CLEARANCE**2,
-            CAR.length / 2,
+            CAR.length / 2, self._gaps, self._target, self._remaining, self._approaching, self._asks,
         )  # fmt: skip
 
     def step(
@@ -165,14 +169,14 @@ class Traffic:
         if not len(self):
             return
         walkers = np.zeros((0, 2)) if walkers is None else walkers
-        gaps, target, remaining, approaching, asks = self._plan(ego_discs, ego_ahead, walkers)
         # Before an intersection: ask for it once close and nothing is in between; wait until granted.
-        for k in asks.nonzero()[0]:
-            self.holding[k] = self.request(int(self.next_junction[k]), int(k), bool(self.yields[k]))
+        if self._plan(ego_discs, ego_ahead, walkers):
+            for k in self._asks.nonzero()[0]:
+                self.holding[k] = self.request(int(self.next_junction[k]), int(k), bool(self.yields[k]))
         # Solid: never further than what is in the way, whatever the speed.
         if kernels.traffic_move(
-            target, remaining, approaching, self.holding, self.speed, self.s, gaps, dt, STOP_MARGIN,
-            self.paths.length, self.piece,
+            self._target, self._remaining, self._approaching, self.holding, self.speed, self.s, self._gaps, dt,
+            STOP_MARGIN, self.paths.length, self.piece,
         ):  # fmt: skip
             for k in (self.s > self.paths.length[self.piece]).nonzero()[0]:
                 self._next_piece(int(k))
