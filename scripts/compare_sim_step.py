@@ -20,12 +20,20 @@ trees then share the machine's noise second by second, which on a shared VM swin
 fresh processes; but they also share one process's memory and Panda3D engine (each renderer is
 drawn only when its tree renders).
 
+Each timed block starts with a full garbage collection (`gc.collect()`), in both modes. With
+LeRobot and torch imported, a process holds some 334,000 objects that Python's collector tracks,
+so one full collection takes about 0.15 s here. The first comes soon after the imports, at a
+moment that depends on how a tree allocates; landing in a 600-step block of a tree that runs
+4,000 steps/s, it halved that block's figure. A long run (collection, a benchmark) pays it once:
+100,000 steps without cameras saw 11 young-generation collections and no full one (21 ms in all).
+
 It prints every round, each tree's medians, the ratios of this tree's medians to each old
 tree's, and the ratio of this tree's rate without cameras to its render rate. The machine should
 be otherwise idle.
 """
 
 import argparse
+import gc
 import importlib
 import inspect
 import json
@@ -44,7 +52,7 @@ FIGURES = ("without cameras", "render 3 cam", "step 3 cam")
 # Run in each tree's process. Older trees' `_drive` takes (town, steps, seed, renderer) and drives
 # 15 cars and 25 walkers itself; newer ones take the counts and return (rate, rendering share).
 MEASURE = """
-import inspect, json
+import gc, inspect, json
 from lerobot_cil.contract import CAMERA_NAMES
 from lerobot_cil.sim import throughput
 from lerobot_cil.sim.render import TownRenderer
@@ -57,11 +65,14 @@ if "vehicles" in inspect.signature(throughput._drive).parameters:
 else:
     drive = lambda n, r=None: throughput._drive(town, n, 0, r)
 drive(20)
+gc.collect()  # see the module's docstring
 out = {"without cameras": drive(600)}
 renderer = TownRenderer(town, CAMERA_NAMES)
 renderer.set_weather(weather("clear_noon"))
 throughput._render_only(renderer, town, 20)
+gc.collect()
 out["render 3 cam"] = throughput._render_only(renderer, town, 400)
+gc.collect()
 out["step 3 cam"] = drive(500, renderer)
 print(json.dumps(out))
 """
@@ -124,11 +135,13 @@ class _Loaded:
         return self.throughput._drive(self.town, steps, 0, renderer)
 
     def block(self) -> dict[str, float]:
-        return {
-            "without cameras": self.drive(300),
-            "render 3 cam": self.throughput._render_only(self.empty_streets, self.town, 150),
-            "step 3 cam": self.drive(150, self.renderer),
-        }
+        gc.collect()  # see the module's docstring
+        out = {"without cameras": self.drive(300)}
+        gc.collect()
+        out["render 3 cam"] = self.throughput._render_only(self.empty_streets, self.town, 150)
+        gc.collect()
+        out["step 3 cam"] = self.drive(150, self.renderer)
+        return out
 
 
 def in_one_process(trees: list[Path], rounds: int) -> dict[Path, list[dict[str, float]]]:
