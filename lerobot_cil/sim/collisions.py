@@ -87,7 +87,7 @@ class BodyCollider:
 
     def discs_of(self, position: np.ndarray, heading: np.ndarray) -> np.ndarray:
         """(3, 2) `disc_centres` of one pose given as its position and unit heading (fewer calls)."""
-        return kernels.disc_centres(position[None], heading[None], self.discs)[0]
+        return kernels.pose_discs(position, heading, self.discs)
 
     def _static(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Body samples on obstacle cells and whether any sample is off the map, per pose."""

@@ -47,12 +47,6 @@ class EpisodeLog:
         self._inside: tuple[int, int | None, int] | None = None  # (node, road it came from, command)
         self._last_position = np.zeros(2)
 
-    def _junction_at(self, position: np.ndarray) -> int | None:
-        if not len(self._nodes):
-            return None
-        k = kernels.first_within(self._centres, float(position[0]), float(position[1]), STOP_DISTANCE)
-        return int(self._nodes[k]) if k >= 0 else None
-
     def _road_toward(self, node: int, position: np.ndarray) -> int | None:
         """The neighbour whose road leaves `node` toward `position` (the first or last pose in the
         junction's box: the side the car crosses), or None off the road (a sidewalk, a corner)."""
@@ -74,7 +68,13 @@ class EpisodeLog:
         """After every step: the car's pose, the planner's command now, the walkers' positions."""
         if command != self._command and command != FOLLOW:
             self.commands.append(COMMAND_NAMES[command])
-        node = self._junction_at(position)
+        town, x, y = self.town, float(position[0]), float(position[1])
+        k, ahead = kernels.junction_and_walkers_ahead(
+            self._centres, STOP_DISTANCE, np.ascontiguousarray(walkers, dtype=np.float64).reshape(-1, 2), x, y,
+            float(heading[0]), float(heading[1]), AHEAD_M, ROAD_REACH_M, town.origin, 1.0 / CELL, town.cls,
+            _ON_ROAD,
+        )  # fmt: skip
+        node = int(self._nodes[k]) if k >= 0 else None
         if self._inside is not None and node != self._inside[0]:
             entered, came_from, said = self._inside
             went_to = self._road_toward(entered, self._last_position)  # the last pose inside, as on entry
@@ -91,14 +91,7 @@ class EpisodeLog:
             self._inside = (node, came_from, self._command if command == FOLLOW else command)
         self._command = command
         self._last_position = position
-        if len(walkers):
-            town = self.town
-            ahead = kernels.on_road_ahead(
-                np.ascontiguousarray(walkers, dtype=np.float64), float(position[0]), float(position[1]),
-                float(heading[0]), float(heading[1]), AHEAD_M, ROAD_REACH_M, town.origin, 1.0 / CELL, town.cls,
-                _ON_ROAD,
-            )  # fmt: skip
-            self.pedestrians_ahead.update(ahead.tolist())
+        self.pedestrians_ahead.update(ahead.tolist())
 
     def record(self) -> dict:
         """The log so far; a junction the car is still in (stopped or stuck there) has `taken`

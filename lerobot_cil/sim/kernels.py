@@ -107,9 +107,22 @@ def disc_centres(position, heading, offsets):
     out = np.empty((n, k, 2))
     for i in range(n):
         for j in range(k):
-            out[i, j, 0] = position[i, 0] + offsets[j] * heading[i, 0]
-            out[i, j, 1] = position[i, 1] + offsets[j] * heading[i, 1]
+            out[i, j, 0], out[i, j, 1] = _disc(position[i], heading[i], offsets[j])
     return out
+
+
+@njit(cache=True)
+def pose_discs(position, heading, offsets):
+    """(k, 2) `disc_centres` of one pose: its position (2,) and unit heading (2,)."""
+    out = np.empty((len(offsets), 2))
+    for j in range(len(offsets)):
+        out[j, 0], out[j, 1] = _disc(position, heading, offsets[j])
+    return out
+
+
+@njit(cache=True)
+def _disc(position, heading, offset):
+    return position[0] + offset * heading[0], position[1] + offset * heading[1]
 
 
 @njit(cache=True)
@@ -538,6 +551,17 @@ def first_within(centres, x, y, radius):
         if max(abs(centres[j, 0] - x), abs(centres[j, 1] - y)) <= radius:
             return j
     return -1
+
+
+@njit(cache=True)
+def junction_and_walkers_ahead(
+    centres, radius, walkers, x, y, hx, hy, ahead, reach, origin, inverse_cell, cls, on_road
+):  # fmt: skip
+    """`first_within` the junction `centres` and `on_road_ahead` of the walkers, for the car at
+    (x, y) heading (hx, hy), in one call (the episode log's step)."""
+    return first_within(centres, x, y, radius), on_road_ahead(
+        walkers, x, y, hx, hy, ahead, reach, origin, inverse_cell, cls, on_road
+    )
 
 
 @njit(cache=True)
