@@ -1,5 +1,5 @@
 """The simulator step's inner loops, compiled (numba; cached on disk after the first run, which
-compiles them in about 15 s).
+compiles them in about 18 s).
 
 Traffic, walkers, the expert and the ego car's checks handle a few dozen agents, so a numpy
 expression over them costs its call overhead, not its arithmetic: the step made some 480 Python
