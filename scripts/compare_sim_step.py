@@ -20,12 +20,13 @@ trees then share the machine's noise second by second, which on a shared VM swin
 fresh processes; but they also share one process's memory and Panda3D engine (each renderer is
 drawn only when its tree renders).
 
-Each timed block starts with a full garbage collection (`gc.collect()`), in both modes. With
-LeRobot and torch imported, a process holds some 334,000 objects that Python's collector tracks,
-so one full collection takes about 0.15 s here. The first comes soon after the imports, at a
-moment that depends on how a tree allocates; landing in a 600-step block of a tree that runs
-4,000 steps/s, it halved that block's figure. A long run (collection, a benchmark) pays it once:
-100,000 steps without cameras saw 11 young-generation collections and no full one (21 ms in all).
+Each timed block starts with a full garbage collection (`gc.collect()`), in both modes. A fresh
+process imports LeRobot and torch through the package and holds some 334,000 objects that
+Python's collector tracks, so one full collection takes about 0.15 s here (the one-process copies
+import neither). The first comes soon after the imports, at a moment that depends on how a tree
+allocates; landing in a 600-step block of a tree that runs 4,700 steps/s, it halved that block's
+figure. A long run (collection, a benchmark) pays one near its start; over the next 100,000 steps
+without cameras there were 11 young-generation collections and no full one (21 ms in all).
 
 It prints every round, each tree's medians, the ratios of this tree's medians to each old
 tree's, and the ratio of this tree's rate without cameras to its render rate. The machine should

@@ -3,8 +3,8 @@ compiles them in about 18 s).
 
 Traffic, walkers, the expert and the ego car's checks handle a few dozen agents, so a numpy
 expression over them costs its call overhead, not its arithmetic: the step made some 480 Python
-and numpy calls (about 180 with these loops). The renderer's read-back (`camera_frames`) is here
-too: one pass over the frame instead of numpy's four.
+and numpy calls (about 160 with these loops, by cProfile's count). The renderer's read-back
+(`camera_frames`) is here too: one pass over the frame instead of numpy's four.
 These loops do the same float64 arithmetic with the same comparisons, in the same order except
 for a few sums and two-term dot products (numpy sums pairwise and its matmul may fuse multiply-adds)
 whose results only meet thresholds, so a seed drives the same episode as before them (tested).
