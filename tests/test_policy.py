@@ -203,8 +203,9 @@ def test_inference_post_processing_flags(dataset):
     assert (policy.select_action(batch)[:, 1] == 0).all()
 
 
+@pytest.mark.parametrize("label", ["constant", "pursuit"])
 @pytest.mark.parametrize("side_cameras", [("left", "right"), ("right", "left")])
-def test_side_cameras_shift_the_steering_label(dataset, side_cameras):
+def test_side_cameras_shift_the_steering_label(dataset, side_cameras, label):
     """Each side camera gets its own correction, whatever the order it is listed in."""
     policy, pre, _ = build(
         BranchedCILConfig,
@@ -212,21 +213,91 @@ def test_side_cameras_shift_the_steering_label(dataset, side_cameras):
         side_camera_probability=1.0,
         use_augmentation=False,
         side_cameras=side_cameras,
+        side_camera_label=label,
     )
     batch = pre(batch_of(dataset, 8))
     policy.train()
     torch.manual_seed(0)
     images, target = policy._training_images_and_target(batch)
     original = batch["action"][:, 0]
-    shift = 0.6 * math.radians(30)
+    speed = batch["observation.state"][:, 0] * policy.speed_std + policy.speed_mean
+    shift = pursuit_correction(speed, math.radians(30))
+    if label == "constant":
+        shift = torch.full_like(speed, 0.6 * math.radians(30))
     from_left = (images == batch["observation.images.left"]).flatten(1).all(1)
     from_right = (images == batch["observation.images.right"]).flatten(1).all(1)
     assert (from_left | from_right).all() and from_left.any() and from_right.any()
-    assert target[from_left, 0].allclose((original[from_left] + shift).clamp(-1, 1))
-    assert target[from_right, 0].allclose((original[from_right] - shift).clamp(-1, 1))
+    assert target[from_left, 0].allclose((original[from_left] + shift[from_left]).clamp(-1, 1))
+    assert target[from_right, 0].allclose((original[from_right] - shift[from_right]).clamp(-1, 1))
     policy.eval()
     images, target = policy._training_images_and_target(batch)
     assert images is batch["observation.images.center"] and target[:, 0].equal(original)
+
+
+def pursuit_correction(speed, yaw: float):
+    """The simulator expert's pure-pursuit steering for a heading error `yaw` (its own formula)."""
+    lookahead = torch.clamp(0.6 * speed + 2.0, min=4.0)
+    return torch.atan(2 * 2.7 * math.sin(yaw) / lookahead) / math.radians(35.0)
+
+
+def test_pursuit_side_camera_label_is_what_the_expert_would_steer(dataset):
+    """0.31 for the constant label at 30 degrees; the pursuit label, from the expert's own
+    controller: at 5.5 m/s 0.77 (the issue's estimate), more at rest, less when fast, and it
+    follows the simulator's expert, driven with its heading turned by the camera's yaw."""
+    from lerobot_cil.sim.expert import Expert
+    from lerobot_cil.sim.planner import route_from_roads
+    from lerobot_cil.sim.town import make_town
+    from lerobot_cil.sim.vehicle import Vehicle, VehicleState
+
+    policy, _, _ = build(BranchedCILConfig, dataset)
+    constant, _, _ = build(BranchedCILConfig, dataset, side_camera_label="constant")
+    speeds = torch.tensor([0.0, 5.5, 7.0])
+    got = policy.side_camera_correction(speeds)
+    assert got.tolist() == pytest.approx([0.97, 0.77, 0.67], abs=0.01)
+    assert constant.side_camera_correction(speeds).tolist() == pytest.approx([0.314] * 3, abs=1e-3)
+    # The expert on a straight lane, once aligned, once turned 30 degrees left (as the left
+    # camera looks): the difference of its steering is the label's correction.
+    town = make_town("town1")
+    road = max(town.lanes, key=lambda r: (town.lanes[r].tangents @ town.lanes[r].tangents[0]).min())
+    route = route_from_roads(town, [road], 1.0, town.lanes[road].length - 1.0)
+    (x, y), (tx, ty) = route.path.points[3], route.path.tangents[3]
+    for speed in (0.0, 5.5):
+        steer = []
+        for turn in (0.0, math.radians(30)):
+            vehicle = Vehicle(VehicleState(float(x), float(y), math.atan2(ty, tx) + turn, speed))
+            steer.append(Expert(route).act(vehicle)[0])
+        expected = float(policy.side_camera_correction(torch.tensor([speed]))[0])
+        assert steer[1] - steer[0] == pytest.approx(expected, abs=0.03), speed
+
+
+def test_standstill_balancing_weighs_moving_off_like_waiting(dataset):
+    """Frames at rest that move off get the waiting ones' total weight (capped), only in
+    training and only with balance_standstill; the weights still sum to 1."""
+    policy, pre, _ = build(BranchedCILConfig, dataset, use_augmentation=False)
+    off, _, _ = build(BranchedCILConfig, dataset, use_augmentation=False, balance_standstill=False)
+    batch = pre(batch_of(dataset, 8))
+    n = batch["action"].shape[0]
+    state = batch["observation.state"].clone()
+    at_rest = torch.tensor([True, True, True, True, True, False, False, False])[:n]
+    speed = torch.where(at_rest, 0.0, 6.0)
+    state[:, 0] = (speed - policy.speed_mean) / policy.speed_std
+    batch["observation.state"] = state
+    batch[COMMAND_KEY] = torch.zeros(n, dtype=torch.long)  # one command: plain weights 1/n
+    target = batch["action"].reshape(n, -1).float().clone()
+    target[:, 1] = torch.tensor([-1.0, -1.0, -1.0, -1.0, 0.5, 0.3, 0.3, 0.3])[:n]  # 4 wait, 1 goes
+    per_sample = torch.ones(n)
+    for p in (policy, off):
+        p.train()
+    weights = policy._sample_weights(batch, per_sample, target)
+    assert weights.sum() == pytest.approx(1.0)
+    assert weights[4] == pytest.approx(4 * weights[5]) and weights[0] == pytest.approx(weights[5])
+    assert off._sample_weights(batch, per_sample, target).tolist() == pytest.approx([1 / n] * n)
+    policy.eval()
+    assert policy._sample_weights(batch, per_sample, target).tolist() == pytest.approx([1 / n] * n)
+    policy.train()
+    policy.config.standstill_max_weight = 2.0
+    capped = policy._sample_weights(batch, per_sample, target)
+    assert capped[4] == pytest.approx(2 * capped[5])
 
 
 def test_augmentation_only_while_training(dataset):

@@ -122,11 +122,31 @@ class CILConfig(PreTrainedConfig):
     augmentation: PhotometricAugmentationConfig = field(default_factory=PhotometricAugmentationConfig)
 
     # Side cameras: when their frames are in the batch, this share of the samples is drawn from a
-    # side camera instead of the centre one, with the steering label corrected by
-    # gain * yaw (radians): towards the road centre, i.e. right for the left camera.
+    # side camera instead of the centre one, with the steering label corrected towards the road
+    # (right for the left camera). "pursuit": by what a pure-pursuit driver (the simulator's
+    # expert) adds for a heading error of the camera's yaw at the frame's speed,
+    # atan(2 wheelbase sin(yaw) / lookahead) / max_steer with lookahead = max(lookahead_min,
+    # lookahead_gain * speed + lookahead_offset): 0.97 at rest, 0.77 at 5.5 m/s for 30 degrees
+    # and the defaults (the simulator car's wheelbase and steering lock, the expert's lookahead).
+    # "constant": side_camera_steering_gain * yaw (radians), 0.31 for 30 degrees.
     side_camera_probability: float = 0.5
     side_camera_angle_deg: float = 30.0
+    side_camera_label: Literal["pursuit", "constant"] = "pursuit"
     side_camera_steering_gain: float = 0.6
+    side_camera_wheelbase: float = 2.7  # m
+    side_camera_max_steer_deg: float = 35.0  # road-wheel angle at steering +-1
+    side_camera_lookahead_min: float = 4.0  # m
+    side_camera_lookahead_gain: float = 0.6  # s
+    side_camera_lookahead_offset: float = 2.0  # m
+    # The inertia problem: at standstill the expert mostly waits (for walkers, for a car crossing
+    # the junction) and moves off in few frames, so short training runs learn that a car at rest
+    # stays at rest. With balance_standstill the frames at rest whose label moves off (throttle
+    # above 0) get, in total, the weight of those that wait (throttle at or below 0), from the
+    # running counts of both seen in training; one such frame weighs at most
+    # standstill_max_weight times what it would otherwise.
+    balance_standstill: bool = True
+    standstill_speed: float = 0.5  # m/s: "at rest" below it
+    standstill_max_weight: float = 10.0
 
     # Inference post-processing known from the authors' CARLA agent (off by default).
     brake_threshold: float = 0.0  # negative throttle smaller than this in magnitude becomes 0
@@ -202,6 +222,20 @@ class CILConfig(PreTrainedConfig):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if self.side_camera_label not in ("pursuit", "constant"):
+            raise ValueError(f"side_camera_label must be pursuit or constant, got {self.side_camera_label!r}")
+        if (
+            min(self.side_camera_wheelbase, self.side_camera_max_steer_deg, self.side_camera_lookahead_min)
+            <= 0
+        ):
+            raise ValueError(
+                "side_camera_wheelbase, side_camera_max_steer_deg and side_camera_lookahead_min must be > 0"
+            )
+        if self.standstill_max_weight < 1.0 or self.standstill_speed <= 0:
+            raise ValueError(
+                f"standstill_max_weight must be >= 1 and standstill_speed > 0, got "
+                f"{self.standstill_max_weight} and {self.standstill_speed}"
+            )
         if self.brake_threshold < 0:
             raise ValueError(f"brake_threshold must be >= 0, got {self.brake_threshold}")
         # The augmentation works on [0, 1] pixels (it clamps, and salt-and-pepper writes 0 and 1)

@@ -184,6 +184,9 @@ class CILPolicy(PreTrainedPolicy):
         mean, std = self._dataset_speed_stats or (0.0, 1.0)
         self.register_buffer("speed_mean", torch.tensor(mean, dtype=torch.float32))
         self.register_buffer("speed_std", torch.tensor(std, dtype=torch.float32))
+        # Frames at rest seen in training (waiting, moving off), for balance_standstill. Not saved:
+        # a resumed run counts afresh.
+        self.register_buffer("standstill_counts", torch.zeros(2, dtype=torch.float32), persistent=False)
         self._onnx_runner: OnnxRunner | None = None
 
     @classmethod
@@ -247,7 +250,7 @@ class CILPolicy(PreTrainedPolicy):
         if predicted_speed is not None:
             speed_error = (predicted_speed.float().squeeze(1) - self._speed(batch).squeeze(1)) ** 2
             per_sample = per_sample + self.config.speed_loss_weight * speed_error
-        weights = self._sample_weights(batch, per_sample)
+        weights = self._sample_weights(batch, per_sample, target)
         loss = (weights * per_sample).sum()
         info = {
             f"mse_{name}": (weights * squared[:, i]).sum().item()
@@ -355,7 +358,7 @@ class CILPolicy(PreTrainedPolicy):
         n = images.shape[0]
         use_side = torch.rand(n, device=images.device) < p
         which = torch.randint(0, len(sides), (n,), device=images.device)
-        correction = self.config.side_camera_steering_gain * math.radians(self.config.side_camera_angle_deg)
+        correction = self.side_camera_correction(self._speed_m_s(batch))
         shift = torch.zeros(n, device=images.device)
         images = images.clone()
         for i, (key, sign) in enumerate(sides):
@@ -370,12 +373,48 @@ class CILPolicy(PreTrainedPolicy):
         target[:, s] = (target[:, s] + shift).clamp(-1.0, 1.0)
         return images, target
 
-    def _sample_weights(self, batch: dict[str, Tensor], per_sample: Tensor) -> Tensor:
+    def side_camera_correction(self, speed: Tensor) -> Tensor:
+        """The steering added to a side camera's label (turned left: +, steer right), per sample."""
+        cfg = self.config
+        yaw = math.radians(cfg.side_camera_angle_deg)
+        if cfg.side_camera_label == "constant":
+            return torch.full_like(speed, cfg.side_camera_steering_gain * yaw)
+        # Pure pursuit of a point `lookahead` ahead on the lane, seen `yaw` off the heading.
+        lookahead = (
+            cfg.side_camera_lookahead_gain * speed.clamp(min=0) + cfg.side_camera_lookahead_offset
+        ).clamp(min=cfg.side_camera_lookahead_min)
+        wheel = torch.atan(2 * cfg.side_camera_wheelbase * math.sin(yaw) / lookahead)
+        return (wheel / math.radians(cfg.side_camera_max_steer_deg)).clamp(max=1.0)
+
+    def _speed_m_s(self, batch: dict[str, Tensor]) -> Tensor:
+        """(B,) speed in m/s (the batch's is normalized), zeros where the policy reads no speed."""
+        if self.config.speed_column not in (self.config.state_names or []) or self._state(batch) is None:
+            n = batch[self.config.camera_key].shape[0]
+            return torch.zeros(n, device=batch[self.config.camera_key].device)
+        return self._speed(batch).squeeze(1) * self.speed_std + self.speed_mean
+
+    def _sample_weights(self, batch: dict[str, Tensor], per_sample: Tensor, target: Tensor) -> Tensor:
         n = per_sample.shape[0]
         # The paper balances the batches of the command-conditional models only.
         if self.config.balance_commands and self.config.conditioning_type() == "command":
-            return command_balancing_weights(self._commands(batch), NUM_COMMANDS)
-        return torch.full((n,), 1.0 / n, device=per_sample.device)
+            weights = command_balancing_weights(self._commands(batch), NUM_COMMANDS)
+        else:
+            weights = torch.full((n,), 1.0 / n, device=per_sample.device)
+        if self.config.balance_standstill and self.training and self.throttle_index is not None:
+            weights = self._balance_standstill(weights, batch, target[:, self.throttle_index])
+        return weights
+
+    def _balance_standstill(self, weights: Tensor, batch: dict[str, Tensor], throttle: Tensor) -> Tensor:
+        """Moving-off frames at rest weighted up to the waiting ones' total (running counts)."""
+        at_rest = self._speed_m_s(batch) < self.config.standstill_speed
+        go = at_rest & (throttle > 0)
+        self.standstill_counts += torch.stack([(at_rest & ~go).sum(), go.sum()]).to(self.standstill_counts)
+        waiting, moving_off = self.standstill_counts.tolist()
+        if moving_off == 0 or not bool(go.any()):
+            return weights
+        factor = min(max(waiting / moving_off, 1.0), self.config.standstill_max_weight)
+        weights = torch.where(go, weights * factor, weights)
+        return weights / weights.sum()
 
     def _post_process(
         self, action: Tensor, batch: dict[str, Tensor], predicted_speed: Tensor | None
