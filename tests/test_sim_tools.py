@@ -13,6 +13,7 @@ import torch
 
 pytest.importorskip("panda3d")
 
+from lerobot_cil.contract import COMMAND_NAMES
 from lerobot_cil.sim import benchmark, collect
 from lerobot_cil.sim.agents import ExpertAgent
 from lerobot_cil.sim.config_env import CilTownEnvConfig
@@ -61,6 +62,16 @@ def test_collected_dataset_loads_with_stock_lerobot_dataset(sim_dataset):
     assert set(commands.tolist()) <= {0.0, 1.0, 2.0, 3.0}
     actions = torch.stack([dataset[i]["action"] for i in range(len(dataset))])
     assert actions.abs().max() <= 1.0 and actions[:, 1].max() > 0  # the expert accelerates from standstill
+    # meta/cil_collect.json says what the frames hold.
+    stats = collect.read_stats(sim_dataset)
+    assert stats["episodes"] == 2 and stats["frames"] == 24
+    assert stats["frames_per_command"] == {n: int((commands == i).sum()) for i, n in enumerate(COMMAND_NAMES)}
+    speeds = torch.stack([dataset[i]["observation.state"][0] for i in range(len(dataset))])
+    at_rest = speeds < collect.STANDSTILL_SPEED
+    go = int((at_rest & (actions[:, 1] > 0)).sum())
+    assert stats["standstill_frames"] == {"wait": int(at_rest.sum()) - go, "go": go}
+    assert stats["standstill_share"] == pytest.approx(float(at_rest.float().mean()))
+    assert set(stats["junction_traversals"]) == {"left", "straight", "right"}
 
 
 def test_collect_refuses_bad_flags(tmp_path, capsys):
@@ -351,6 +362,7 @@ def test_collect_with_workers_makes_the_same_dataset(tmp_path):
         return LeRobotDataset("local/w", root=root)
 
     one, two = run(1), run(2)
+    assert collect.read_stats(one.root) == collect.read_stats(two.root)  # the shards' counts add up
     assert one.num_episodes == two.num_episodes == 2 and len(one) == len(two) == 10
     assert not (tmp_path / "workers2.shards").exists()
     for key in ("observation.state", "action", "noise.steering", "episode_index", "frame_index"):

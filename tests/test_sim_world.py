@@ -12,7 +12,7 @@ from lerobot_cil.sim.episode_log import EpisodeLog
 from lerobot_cil.sim.expert import Expert
 from lerobot_cil.sim.infractions import InfractionCounter, Infractions, check
 from lerobot_cil.sim.planner import LanePoint, plan
-from lerobot_cil.sim.tasks import TASKS, task_route, task_traffic
+from lerobot_cil.sim.tasks import TASKS, junction_route, task_route, task_traffic
 from lerobot_cil.sim.town import SIDEWALK, Town, make_town, town_spec
 from lerobot_cil.sim.vehicle import Vehicle, VehicleState
 from lerobot_cil.sim.world import Simulation, timeout_s
@@ -431,3 +431,28 @@ def test_benchmark_poses_are_distinct_and_straight_routes_do_not_bend():
                     assert heading_spread(town, a.roads) <= STRAIGHT_TOLERANCE_DEG
         with pytest.raises(ValueError, match="distinct straight start-goal poses"):
             task_poses(town, "straight", 150, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("town_name", ["town1", "town2"])
+def test_junction_routes_take_left_straight_and_right_about_equally(town_name):
+    """collect's default routes: every intersection a decision, the three moves balanced (random
+    shortest paths rarely turn left), corners only where the road bends, goal past the last turn."""
+    town = make_town(town_name)
+    rng = np.random.default_rng(0)
+    taken = dict.fromkeys((LEFT, STRAIGHT, RIGHT), 0)
+    for _ in range(30):
+        route = junction_route(town, rng, 180.0)
+        assert route.path.length > 100.0
+        expected = [
+            town.connectors[(a[0], a[1], b[1])].turn
+            for a, b in itertools.pairwise(route.roads)
+            if town.is_intersection(a[1])
+        ]
+        assert [t[1] for t in route.turns] == expected
+        for _, command, _, s_exit in route.turns:
+            taken[command] += 1
+            assert s_exit < route.path.length
+    total = sum(taken.values())
+    assert total >= 30 * 2, taken  # about one junction per lane
+    for command, count in taken.items():
+        assert 0.25 * total <= count <= 0.42 * total, (command, taken)

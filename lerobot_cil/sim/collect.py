@@ -3,8 +3,11 @@
     lerobot-cil collect --town=town1 --episodes=20 --noise_fraction=0.1 \
         --repo_id=local/cil_town1 --root=data/cil_town1 --seed=0
 
-Each episode drives a random planned route under a training weather, among the dynamic task's
-traffic (other cars and pedestrians at CoRL2017's density) unless `--vehicles`/`--pedestrians` say.
+Each episode drives a planned route under a training weather, among the dynamic task's traffic
+(other cars and pedestrians at CoRL2017's density) unless `--vehicles`/`--pedestrians` say. The
+routes (`--routes`): `junctions` (the default) go from intersection to intersection taking left,
+straight and right about equally often (`tasks.junction_route`), so that every command has turns
+to learn from; `random` are shortest paths between random places, mostly straight on.
 The paper's noise injection: on `noise_fraction` of the time a triangular steering perturbation
 is added to what the car receives; the dataset's action is always the expert's own (corrective)
 control, and the perturbation is kept in the separate column `noise.steering`.
@@ -12,6 +15,11 @@ control, and the perturbation is kept in the separate column `noise.steering`.
 frame, metres) for the goal-conditional baseline; other policies ignore those columns.
 `--workers=N` collects with N processes (one per core) and merges their shards into one dataset
 with LeRobot's dataset aggregation; the data are the same whatever N.
+
+What the data hold is printed and written to `meta/cil_collect.json`: the junction traversals per
+command (the car drove through the intersection under that command), the frames per command, and
+the standstill frames (speed below `STANDSTILL_SPEED`), split into the expert waiting (braking)
+and moving off (throttle up), so a dataset can be checked before training on it.
 """
 
 import argparse
@@ -23,18 +31,32 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_cil.contract import ACTION_KEY, CAMERA_NAMES, COMMAND_COLUMN, SPEED_COLUMN, STATE_KEY, image_key
+from lerobot_cil.contract import (
+    ACTION_KEY,
+    CAMERA_NAMES,
+    COMMAND_COLUMN,
+    COMMAND_NAMES,
+    SPEED_COLUMN,
+    STATE_KEY,
+    image_key,
+)
 from lerobot_cil.dataset import contract_features, create_dataset
 from lerobot_cil.noise import TriangularNoiseConfig, TriangularSteeringNoise
 from lerobot_cil.processes import die_with_parent, sigterm_unwinds, unwind_on_sigterm
 from lerobot_cil.sim.agents import ExpertAgent
-from lerobot_cil.sim.tasks import random_route, task_traffic
+from lerobot_cil.sim.tasks import junction_route, random_route, task_traffic
 from lerobot_cil.sim.town import TOWNS, make_town
 from lerobot_cil.sim.weather import weather, weather_names
 from lerobot_cil.sim.world import GOAL_COLUMNS, Simulation
 
 NOISE_KEY = "noise.steering"
 TASK_TEXT = "drive to the goal, following the navigation commands"
+ROUTES = ("junctions", "random")
+STANDSTILL_SPEED = 0.5  # m/s: below it the car stands (as the benchmark's "never moved")
+STATS_FILE = "cil_collect.json"  # in the dataset's meta/
+# How far a junction route reaches, per second of the episode: about the expert's mean speed
+# with the slowing for turns (its cruise is 7 m/s).
+ROUTE_M_PER_S = 6.0
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -58,6 +80,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         type=int,
         default=None,
         help="pedestrians (default: the dynamic task's, CoRL2017's density)",
+    )
+    parser.add_argument(
+        "--routes",
+        default="junctions",
+        choices=ROUTES,
+        help="junctions: intersection to intersection, left/straight/right balanced; "
+        "random: shortest paths between random places",
     )
     parser.add_argument("--weather", default="train", help="train, test, all, or a weather name")
     parser.add_argument("--cameras", default=",".join(CAMERA_NAMES))
@@ -116,7 +145,58 @@ class CollectSettings:
     image_size: tuple[int, int]
     use_videos: bool
     goal_columns: bool
+    routes: str = "junctions"
     town_overrides: tuple[tuple[str, object], ...] = ()
+
+
+def empty_totals() -> dict[str, int]:
+    """The counters of a collection, flat so that the shards' totals add up key by key."""
+    totals = {"episodes": 0, "frames": 0, "success": 0, "noisy": 0}
+    for name in COMMAND_NAMES:
+        totals[f"frames.{name}"] = 0
+        totals[f"traversals.{name}"] = 0
+    totals["standstill.wait"] = totals["standstill.go"] = 0
+    return totals
+
+
+def count_frame(totals: dict[str, int], command: int, speed: float, throttle: float) -> None:
+    totals["frames"] += 1
+    totals[f"frames.{COMMAND_NAMES[command]}"] += 1
+    if speed < STANDSTILL_SPEED:
+        totals["standstill.go" if throttle > 0 else "standstill.wait"] += 1
+
+
+def count_traversals(totals: dict[str, int], route, s_before: float, s_after: float) -> None:
+    """A junction is traversed when the car's progress passes the end of its connector."""
+    for _, command, _, s_exit in route.turns:
+        if s_before < s_exit <= s_after:
+            totals[f"traversals.{COMMAND_NAMES[command]}"] += 1
+
+
+def dataset_stats(totals: dict[str, int]) -> dict:
+    """What `meta/cil_collect.json` says of a dataset (and `collect` prints)."""
+    frames = max(totals["frames"], 1)
+    standing = totals["standstill.wait"] + totals["standstill.go"]
+    return {
+        "episodes": totals["episodes"],
+        "frames": totals["frames"],
+        "goal_reached": totals["success"],
+        "noise_share": totals["noisy"] / frames,
+        "junction_traversals": {n: totals[f"traversals.{n}"] for n in COMMAND_NAMES[1:]},
+        "frames_per_command": {n: totals[f"frames.{n}"] for n in COMMAND_NAMES},
+        "standstill_speed_m_s": STANDSTILL_SPEED,
+        "standstill_share": standing / frames,
+        "standstill_frames": {"wait": totals["standstill.wait"], "go": totals["standstill.go"]},
+    }
+
+
+def describe(stats: dict) -> str:
+    turns = ", ".join(f"{n} {k}" for n, k in stats["junction_traversals"].items())
+    still = stats["standstill_frames"]
+    return (
+        f"junction traversals: {turns}; standstill {stats['standstill_share']:.1%} of frames "
+        f"({still['wait']} waiting, {still['go']} moving off)"
+    )
 
 
 def _collect_episodes(settings: CollectSettings, root: Path, episodes: range, position: int = 0) -> dict:
@@ -137,13 +217,16 @@ def _collect_episodes(settings: CollectSettings, root: Path, episodes: range, po
     pedestrians = walkers if c.pedestrians is None else c.pedestrians
     state_names = (SPEED_COLUMN, COMMAND_COLUMN, *(GOAL_COLUMNS if c.goal_columns else ()))
     weathers = weather_names(c.weather_split)
-    totals = {"episodes": 0, "frames": 0, "success": 0, "noisy": 0}
+    totals = empty_totals()
     expert = ExpertAgent()
     label = f"Collecting in {c.town}" + (f" [{position + 1}]" if position else "")
     bar = tqdm(episodes, desc=label, unit="episode", position=position)
     for k in bar:
         rng = np.random.default_rng([c.seed, k])
-        route = random_route(world, rng)
+        if c.routes == "junctions":
+            route = junction_route(world, rng, ROUTE_M_PER_S * c.max_steps / c.fps)
+        else:
+            route = random_route(world, rng)
         sim_seed, noise_seed = int(rng.integers(2**31)), int(rng.integers(2**31))
         renderer.set_weather(weather(weathers[int(rng.integers(len(weathers)))]))
         sim = Simulation(
@@ -162,9 +245,12 @@ def _collect_episodes(settings: CollectSettings, root: Path, episodes: range, po
             frame[NOISE_KEY] = np.array([perturbation], dtype=np.float32)
             frame["task"] = TASK_TEXT
             dataset.add_frame(frame)
-            totals["frames"] += 1
+            count_frame(totals, sim.command, sim.speed, throttle)
             totals["noisy"] += perturbation != 0.0
+            route_before, s_before = sim.route, sim.progress.s
             result = sim.step(float(np.clip(steering + perturbation, -1, 1)), throttle)
+            if sim.route is route_before:  # after a replan the new route's junctions count from here
+                count_traversals(totals, route_before, s_before, sim.progress.s)
             if result.done:
                 break
         totals["episodes"] += 1
@@ -193,7 +279,9 @@ def collect(settings: CollectSettings, root: str | Path, episodes: int, workers:
         raise FileExistsError(f"{root} already holds data; choose another --root or remove it first")
     workers = max(1, min(workers, episodes))
     if workers == 1:
-        return _collect_episodes(settings, root, range(episodes))
+        totals = _collect_episodes(settings, root, range(episodes))
+        write_stats(root, totals)
+        return totals
     import multiprocessing
 
     from lerobot.datasets.aggregate import aggregate_datasets
@@ -226,7 +314,19 @@ def collect(settings: CollectSettings, root: str | Path, episodes: int, workers:
     aggregate_datasets([settings.repo_id] * workers, settings.repo_id, roots=roots, aggr_root=root)
     parts = [json.loads(r.with_name(r.name + ".totals.json").read_text()) for r in roots]
     shutil.rmtree(shards)
-    return {key: sum(part[key] for part in parts) for key in parts[0]}
+    totals = {key: sum(part[key] for part in parts) for key in parts[0]}
+    write_stats(root, totals)
+    return totals
+
+
+def write_stats(root: Path, totals: dict[str, int]) -> None:
+    (root / "meta" / STATS_FILE).write_text(json.dumps(dataset_stats(totals), indent=2))
+
+
+def read_stats(root: str | Path) -> dict | None:
+    """A collected dataset's `meta/cil_collect.json`, or None (another tool recorded it)."""
+    path = Path(root) / "meta" / STATS_FILE
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -245,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         image_size=(args.image_height, args.image_width),
         use_videos=args.video == "true",
         goal_columns=args.goal_columns == "true",
+        routes=args.routes,
     )
     try:
         totals = collect(settings, args.root, args.episodes, args.workers)
@@ -256,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         f"wrote {totals['episodes']} episodes, {totals['frames']} frames to {args.root} "
         f"(goal reached in {totals['success']}, noise active on {share:.0%} of frames)"
     )
+    print(f"{describe(dataset_stats(totals))} (in {Path(args.root) / 'meta' / STATS_FILE})")
     return 0
 
 

@@ -196,3 +196,43 @@ def longest_route(town: Town) -> float:
         c.path.length for c in town.connectors.values()
     )
     return max(farthest_road(town, road) for road in town.lanes) + 4 * block
+
+
+JUNCTION_COMMANDS = (LEFT, STRAIGHT, RIGHT)
+
+
+def junction_route(town: Town, rng: np.random.Generator, length: float) -> Route:
+    """A training route of about `length` metres that is dense in junction decisions: it starts
+    at most one lane before an intersection and, at every intersection, takes the move whose
+    command this route has taken least so far (ties drawn at random), so left, straight and right
+    come out about equally often whatever the town's mix of junction shapes. Random start-goal
+    routes (`random_route`) are shortest paths: they go straight or follow most of the time, and
+    a short episode of one holds about two junctions, rarely a left turn."""
+    lanes = sorted(town.lanes)
+    taken = dict.fromkeys(JUNCTION_COMMANDS, 0)
+    road = lanes[int(rng.integers(len(lanes)))]
+    lane = town.lanes[road]
+    # Start anywhere on the first lane but its very ends: a command zone is at most one lane away.
+    start_s = float(rng.uniform(1.0, max(1.0, lane.length - 3.0)))
+    roads, total = [road], lane.length - start_s
+    while total < length:
+        u, v = roads[-1]
+        moves = {w: town.connectors[(u, v, w)] for w in town.next_nodes(u, v)}
+        if not moves:
+            break  # a dead end: the route ends on this lane
+        choices = [w for w, c in moves.items() if c.is_intersection]
+        if choices:
+            fewest = min(taken[moves[w].command] for w in choices)
+            best = [w for w in choices if taken[moves[w].command] == fewest]
+            w = best[int(rng.integers(len(best)))]
+            taken[moves[w].command] += 1
+        else:
+            w = next(iter(moves))  # a corner: the road's only way on
+        total += moves[w].path.length + town.lanes[(v, w)].length
+        roads.append((v, w))
+    last = town.lanes[roads[-1]]
+    # The goal well inside the last lane, so the last junction is completed before the goal.
+    goal_s = last.length - 1.0
+    if len(roads) == 1:
+        goal_s = max(goal_s, start_s + 1.0)
+    return route_from_roads(town, roads, start_s, min(goal_s, last.length))
