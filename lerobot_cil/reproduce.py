@@ -67,7 +67,7 @@ from lerobot_cil.lerobot_train import lerobot_train_script
 from lerobot_cil.machine import available_cores
 from lerobot_cil.processes import set_torch_threads, threads_per_worker, worker_pool
 from lerobot_cil.recipes import RECIPES, dataset_of, recipe
-from lerobot_cil.train_log import parse_loss_line
+from lerobot_cil.train_log import next_logged_step, parse_loss_line, run_marker
 
 log = logging.getLogger("lerobot_cil.reproduce")
 
@@ -356,7 +356,10 @@ def train_stage(row: str, profile: Profile, data_root: Path, run: Path, data_key
     log.info("train %s: %s", row, " ".join(command))
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1"}
     bar = tqdm(total=profile.steps, initial=done if mode == "a" else 0, desc=f"Training {row}", unit="step")
+    start = done if mode == "a" else 0
+    step = start
     with logfile.open(mode) as out:
+        out.write(run_marker(start, profile.log_freq) + "\n")  # the exact steps, for the curve
         process = subprocess.Popen(
             command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, bufsize=1
         )
@@ -364,8 +367,9 @@ def train_stage(row: str, profile: Profile, data_root: Path, run: Path, data_key
         for line in process.stdout:
             out.write(line)
             point = parse_loss_line(line)
-            if point is not None:
-                bar.update(max(0, min(point[0], profile.steps) - bar.n))
+            if point is not None:  # its printed step is rounded above 999: count the lines
+                step = next_logged_step(step, profile.log_freq)
+                bar.update(max(0, min(step, profile.steps) - bar.n))
                 bar.set_postfix(loss=f"{point[1]:.3f}")
         rc = process.wait()
     bar.close()

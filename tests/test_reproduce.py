@@ -16,7 +16,7 @@ from lerobot_cil.recipes import collect_specs, dataset_of, recipe
 from lerobot_cil.reproduce_report import PAPER, aggregate, mcnemar_exact, paired_claims, wilson_interval
 from lerobot_cil.sim.env import CilTownEnv
 from lerobot_cil.sim.world import GOAL_COLUMNS, goal_in_car_frame
-from lerobot_cil.train_log import parse_loss_line, training_curve
+from lerobot_cil.train_log import parse_loss_line, run_marker, training_curve
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
@@ -115,6 +115,38 @@ def test_parse_loss_line():
     small = "step:3 smpl:12 ep:0 epch:0.25 loss:1.099 mse_steering.pos:0.5"
     assert parse_loss_line(small) == (3, 1.099)
     assert parse_loss_line("Creating dataset") is None
+
+
+def _loss_lines(steps: range, loss: float = 0.5) -> list[str]:
+    from lerobot.utils.utils import format_big_number
+
+    return [
+        f"INFO ot_train.py:641 step:{format_big_number(s)} smpl:{format_big_number(32 * s)} loss:{loss}"
+        for s in steps
+    ]
+
+
+def test_training_curve_recovers_exact_steps_past_1k(tmp_path):
+    """lerobot-train prints every step from 1,000 to 1,499 as `1K`: the curve counts lines instead."""
+    log = tmp_path / "row.log"
+    config = "INFO {'log_freq': 25, 'resume': False, 'save_freq': 500}"
+    log.write_text("\n".join([config, *_loss_lines(range(25, 1501, 25))]) + "\n")
+    steps = [step for step, _ in training_curve(log)]
+    assert steps == list(range(25, 1501, 25))
+    # A resumed run, after reproduce's marker: it starts after its checkpoint's step (1,000).
+    resumed = [
+        run_marker(1000, 25),
+        "INFO {'log_freq': 25, 'resume': True}",
+        *_loss_lines(range(1025, 2001, 25), 0.1),
+    ]
+    log.write_text("\n".join([config, *_loss_lines(range(25, 1201, 25)), *resumed]) + "\n")
+    curve = training_curve(log)
+    assert [s for s, _ in curve] == [*range(25, 1201, 25), *range(1025, 2001, 25)]
+    assert curve[-1] == (2000, 0.1)
+    # Without marker or config, lerobot-train's exact checkpoint lines anchor the steps.
+    checkpointed = [*_loss_lines(range(975, 1501, 25)), "INFO Checkpoint policy after step 1500"]
+    log.write_text("\n".join(checkpointed) + "\n")
+    assert [s for s, _ in training_curve(log, log_freq=25)] == list(range(975, 1501, 25))
 
 
 def test_wilson_interval_on_known_values():
