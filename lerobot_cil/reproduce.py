@@ -112,6 +112,10 @@ class Profile:
     train_args: tuple[str, ...] = field(default_factory=tuple)
     town2_weathers: tuple[str, ...] | None = None  # weather splits in town2; None: as in town1
     collect_workers: int = 1  # `lerobot-cil collect --workers` (the data do not depend on it)
+    # validation: every checkpoint of a row drives these poses in town1 (none a benchmark pose,
+    # each once, under the training weathers in turn); the benchmark drives the best one
+    validation_tasks: tuple[str, ...] = ("straight", "one_turn", "navigation")
+    validation_poses: int = 6  # per task
 
     def splits(self, town: str) -> tuple[str, ...]:
         """The weather splits a town is benchmarked under."""
@@ -167,10 +171,12 @@ PROFILES: dict[str, Profile] = {
         batch_size=4,
         num_workers=0,
         log_freq=1,
-        save_freq=None,
+        save_freq=1,  # two checkpoints, for the validation to choose from
         tasks=("straight",),
         weathers=("train",),
         episodes_per_task=1,
+        validation_tasks=("straight",),
+        validation_poses=2,
         # Few policy calls: a 10 m route times out after 13.6 s (the CoRL2017 rule), which at
         # 2 fps is 28 steps, where a full straight route at 10 fps takes up to ~390.
         short_route_m=10.0,
@@ -295,6 +301,15 @@ def checkpoint_of(run: Path) -> Path:
     return run / "checkpoints" / "last" / "pretrained_model"
 
 
+def saved_checkpoints(run: Path) -> dict[int, Path]:
+    """step -> pretrained_model of every checkpoint lerobot-train saved in a run (checkpoints/<step>)."""
+    found = {}
+    for folder in sorted((run / "checkpoints").glob("[0-9]*")):
+        if folder.name.isdigit() and (folder / "pretrained_model" / "model.safetensors").exists():
+            found[int(folder.name)] = folder / "pretrained_model"
+    return found
+
+
 def trained_steps(run: Path) -> int:
     state = run / "checkpoints" / "last" / "training_state" / "training_step.json"
     try:
@@ -405,17 +420,21 @@ def benchmark_settings(
     seed: int,
     dtype: str | None,
     backend: str = "torch",
+    poses: str = "benchmark",
 ) -> dict:
-    """Everything that decides a benchmark's numbers: the key a finished benchmark is reused by."""
+    """Everything that decides a benchmark's (or a validation's, `poses`) numbers: the key a
+    finished one is reused by."""
     from lerobot_cil.sim.world import SIMULATOR_VERSION
 
+    validation = poses == "validation"
     return {
         "town": town,
         "agent": EXPERT if checkpoint is None else str(checkpoint),
-        "episodes_per_task": profile.episodes_per_task,
+        "episodes_per_task": profile.validation_poses if validation else profile.episodes_per_task,
         "seed": seed,
-        "tasks": list(profile.tasks),
-        "weathers": list(profile.splits(town)),
+        "poses": poses,
+        "tasks": list(profile.validation_tasks if validation else profile.tasks),
+        "weathers": ["train"] if validation else list(profile.splits(town)),
         "fps": profile.bench_fps,
         "short_route_m": profile.short_route_m,
         "dtype": None if checkpoint is None else dtype,
@@ -450,7 +469,8 @@ def benchmark_agent(output: Path, settings: dict, checkpoint: Path | None, devic
         extra_settings={
             k: settings[k] for k in ("short_route_m", "dtype", "backend", "model", "simulator_version")
         },
-        desc=f"Benchmark {output.parent.name} in {settings['town']}",
+        desc=f"{settings['poses'].capitalize()} {output.parent.name} in {settings['town']}",
+        poses=settings["poses"],
     )
 
 
@@ -556,7 +576,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = current_rows(out, profile, args)
     table = write_report(out, profile, rows, timings)
     print(table)
-    print(f"\nwrote {out / 'table.md'}, results.json, success.png, training.png, map.png")
+    print(f"\nwrote {out / 'table.md'}, results.json, success.png, training.png, learning.png, map.png")
     return 0
 
 
@@ -570,17 +590,86 @@ def run_stages(
     for row in args.row_list:
         name = datasets[row]["name"]
         timed("train", train_stage, row, profile, out / "data" / name, out / "train" / row, data_keys[name])
+    # Every checkpoint on the validation poses, then the chosen one of each row on the benchmark.
+    timed(
+        "validation",
+        run_benchmarks,
+        pending(validation_targets(out, profile, args, args.row_list), device),
+        args.workers,
+    )
+    for row in args.row_list:
+        choose_checkpoint(out, profile, args, row)
+    timed(
+        "benchmark",
+        run_benchmarks,
+        pending(benchmark_targets(out, profile, args, args.row_list), device),
+        args.workers,
+    )
+
+
+def pending(targets: list[tuple[str, str, Path, dict, Path | None]], device: str) -> list[tuple]:
+    """The jobs of `run_benchmarks` for the targets not yet done with their settings."""
     jobs = []
-    for agent, town, target, settings, checkpoint in benchmark_targets(out, profile, args, args.row_list):
+    for agent, town, target, settings, checkpoint in targets:
+        what = f"{settings['poses']} {agent} in {town}"
         if finished_with(target, settings):
-            log.info("benchmark %s in %s: done (%s)", agent, town, target)
+            log.info("%s: done (%s)", what, target)
             continue
         if target.exists():
-            log.info(
-                "benchmark %s in %s: %s was made with other settings, running again", agent, town, target
-            )
+            log.info("%s: %s was made with other settings, running again", what, target)
         jobs.append((target, settings, checkpoint, device))
-    timed("benchmark", run_benchmarks, jobs, args.workers)
+    return jobs
+
+
+def validation_targets(
+    out: Path, profile: Profile, args: argparse.Namespace, rows: tuple[str, ...]
+) -> list[tuple[str, str, Path, dict, Path | None]]:
+    """(row, town1, JSON, settings, checkpoint) of every saved checkpoint of each trained row:
+    out/val/<row>/<step>.json."""
+    dtype = None if args.benchmark_dtype == "checkpoint" else args.benchmark_dtype
+    targets = []
+    for row in rows if profile.validation_poses > 0 else ():
+        for step, checkpoint in saved_checkpoints(out / "train" / row).items():
+            settings = benchmark_settings(
+                "town1", checkpoint, profile, args.seed, dtype, args.benchmark_backend, "validation"
+            )
+            targets.append((row, "town1", out / "val" / row / f"{step:06d}.json", settings, checkpoint))
+    return targets
+
+
+def choose_checkpoint(out: Path, profile: Profile, args: argparse.Namespace, row: str) -> Path | None:
+    """The checkpoint of a row with the highest validation success (ties: the later one), written
+    to out/val/<row>/choice.json with every checkpoint's validation; None before any validation."""
+    scores = {}
+    for _, _, target, settings, checkpoint in validation_targets(out, profile, args, (row,)):
+        if finished_with(target, settings):
+            episodes = json.loads(target.read_text())["episodes"]
+            step = int(target.stem)
+            scores[step] = (sum(e["success"] for e in episodes), len(episodes), checkpoint)
+    if not scores:
+        return None
+    best = max(scores, key=lambda step: (scores[step][0] / scores[step][1], step))
+    choice = {
+        "row": row,
+        "step": best,
+        "validation": {
+            str(step): {"success": k, "episodes": n} for step, (k, n, _) in sorted(scores.items())
+        },
+    }
+    path = out / "val" / row / "choice.json"
+    if not path.exists() or json.loads(path.read_text()) != choice:
+        log.info("validation %s: step %d chosen (%d of %d episodes)", row, best, *scores[best][:2])
+        path.write_text(json.dumps(choice, indent=2))
+    return scores[best][2]
+
+
+def chosen_checkpoint(out: Path, row: str) -> Path:
+    """What the benchmark drives for a row: the validation's choice, or the last checkpoint."""
+    try:
+        step = int(json.loads((out / "val" / row / "choice.json").read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return checkpoint_of(out / "train" / row)
+    return saved_checkpoints(out / "train" / row).get(step, checkpoint_of(out / "train" / row))
 
 
 def benchmark_targets(
@@ -591,7 +680,7 @@ def benchmark_targets(
     dtype = None if args.benchmark_dtype == "checkpoint" else args.benchmark_dtype
     targets = []
     for agent in (EXPERT, *rows):
-        checkpoint = None if agent == EXPERT else checkpoint_of(out / "train" / agent)
+        checkpoint = None if agent == EXPERT else chosen_checkpoint(out, agent)
         if checkpoint is not None and not (checkpoint / "model.safetensors").exists():
             continue
         for town in TOWNS:

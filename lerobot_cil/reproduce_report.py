@@ -225,6 +225,12 @@ def _frames(out: Path, name: str) -> int | None:
     return json.loads(info.read_text()).get("total_frames") if info.exists() else None
 
 
+def validation_choice(out: Path, row: str) -> dict[str, Any] | None:
+    """`reproduce`'s out/val/<row>/choice.json: each checkpoint's validation, the one chosen."""
+    path = out / "val" / row / "choice.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str, float]) -> dict[str, Any]:
     agents: dict[str, Any] = {}
     for agent in ("expert", *rows):
@@ -241,6 +247,7 @@ def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str
                 dataset=data,
                 dataset_frames=_frames(out, data),
                 final_loss=curve[-1][1] if curve else None,
+                validation=validation_choice(out, agent),
                 paper=dict(
                     zip(
                         (
@@ -305,6 +312,23 @@ def table_markdown(results: dict[str, Any]) -> str:
         t: results["agents"]["expert"][t]["episodes"] for t in TOWNS if results["agents"]["expert"][t]
     }
     lines += ["", f"Episodes per agent and town: {episodes}."]
+    chosen = {a: results["agents"][a].get("validation") for a in order if a != "expert"}
+    if any(chosen.values()):
+        lines += [
+            "",
+            f"Checkpoint benchmarked: the best on the validation poses ({p['validation_poses']} per task, "
+            f"{', '.join(p['validation_tasks'])}, in town1, none a benchmark pose; ties: the later), "
+            "success per checkpoint step (`learning.png`):",
+            "",
+        ]
+        for agent, choice in chosen.items():
+            if choice:
+                steps = ", ".join(
+                    f"{'**' if int(k) == choice['step'] else ''}{k}: {v['success']}/{v['episodes']}"
+                    f"{'**' if int(k) == choice['step'] else ''}"
+                    for k, v in choice["validation"].items()
+                )
+                lines.append(f"- {results['agents'][agent]['label']}: {steps}")
     if results["timings_s"]:
         spent = ", ".join(f"{k} {v / 60:.1f} min" for k, v in results["timings_s"].items())
         lines.append(f"Wall time (all runs in this folder): {spent}.")
@@ -459,6 +483,44 @@ def plot_training(out: Path, rows: tuple[str, ...], path: Path) -> None:
     plt.close(fig)
 
 
+def plot_learning(out: Path, rows: tuple[str, ...], batch_size: int, path: Path) -> None:
+    """One panel per row: training loss and validation success against samples seen, so that a
+    reader sees whether more compute would have helped."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = min(4, max(1, len(rows)))
+    lines = math.ceil(max(1, len(rows)) / columns)
+    fig, axes = plt.subplots(lines, columns, figsize=(3.6 * columns, 2.9 * lines), squeeze=False)
+    for ax in axes.flat[len(rows) :]:
+        ax.axis("off")
+    for ax, row in zip(axes.flat, rows, strict=False):
+        ax.set_title(LABELS[row], fontsize=9)
+        ax.set_xlabel("samples seen", fontsize=8)
+        curve = training_curve(out / "train" / f"{row}.log")
+        if curve:
+            steps, losses = zip(*curve, strict=True)
+            ax.plot([s * batch_size for s in steps], losses, color="tab:blue", lw=1)
+        ax.set_ylabel("training loss", color="tab:blue", fontsize=8)
+        choice = validation_choice(out, row)
+        if choice:
+            twin = ax.twinx()
+            points = sorted(
+                (int(k), 100 * v["success"] / v["episodes"]) for k, v in choice["validation"].items()
+            )
+            twin.plot([k * batch_size for k, _ in points], [v for _, v in points], "o-", color="tab:orange")
+            best = next(v for k, v in points if k == choice["step"])
+            twin.plot([choice["step"] * batch_size], [best], "*", ms=14, color="tab:red", label="chosen")
+            twin.set_ylim(-3, 103)
+            twin.set_ylabel("validation success %", color="tab:orange", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def compose_map(out: Path, rows: tuple[str, ...], path: Path) -> str | None:
     """The benchmark maps of the branched model (or the first row there is), towns side by side."""
     from PIL import Image
@@ -486,4 +548,5 @@ def write_report(out: Path, profile, rows: tuple[str, ...], timings: dict[str, f
     (out / "table.md").write_text(table)
     plot_success(results, out / "success.png")
     plot_training(out, rows, out / "training.png")
+    plot_learning(out, rows, profile.batch_size, out / "learning.png")
     return table

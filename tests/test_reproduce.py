@@ -277,7 +277,15 @@ def test_tiny_profile_end_to_end(tiny_run):
 
     out = tiny_run
     rows = reproduce.PROFILES["tiny"].rows
-    for name in ("table.md", "results.json", "success.png", "training.png", "map.png", "profile.json"):
+    for name in (
+        "table.md",
+        "results.json",
+        "success.png",
+        "training.png",
+        "learning.png",
+        "map.png",
+        "profile.json",
+    ):
         assert (out / name).stat().st_size > 0, name
     for name, state in (("town1", []), ("town1_goal", list(GOAL_COLUMNS))):
         dataset = LeRobotDataset(f"local/cil_{name}", root=out / "data" / name)
@@ -297,6 +305,20 @@ def test_tiny_profile_end_to_end(tiny_run):
         assert results["agents"][row]["final_loss"] is not None
         assert training_curve(out / "train" / f"{row}.log")  # the curve comes from the log
     assert results["map_agent"] == "branched"
+    # Each checkpoint (steps 1 and 2) drove the validation poses; the best one the benchmark.
+    for row in rows:
+        scores = {}
+        for step in (1, 2):
+            val = json.loads((out / "val" / row / f"{step:06d}.json").read_text())
+            assert val["settings"]["poses"] == "validation" and len(val["episodes"]) == 2
+            assert all(e["route_id"].startswith("val-straight-") for e in val["episodes"])
+            scores[step] = sum(e["success"] for e in val["episodes"])
+        choice = json.loads((out / "val" / row / "choice.json").read_text())
+        assert choice["step"] == max(scores, key=lambda k: (scores[k], k))
+        assert results["agents"][row]["validation"] == choice
+        chosen = out / "train" / row / "checkpoints" / f"{choice['step']:06d}" / "pretrained_model"
+        bench = json.loads((out / "bench" / row / "town1.json").read_text())
+        assert bench["settings"]["model"] == reproduce.fingerprint(chosen)
     table = (out / "table.md").read_text().splitlines()
     for label in ("Ours branched", "Goal-conditional", "Expert (ceiling)"):
         line = next(t for t in table if t.startswith(f"| {label} |"))
@@ -408,6 +430,8 @@ def test_a_changed_setting_reruns_only_what_it_changes(tiny_run, monkeypatch):
     argv = ["--profile=tiny", f"--output={out}", "--seed=1", "--rows=branched", "--workers=1"]
     assert reproduce.main(argv) == 0
     assert sorted(p.parent.name + "/" + p.name for p in ran) == [
+        "branched/000001.json",  # the validation poses change with the seed (none a benchmark pose)
+        "branched/000002.json",
         "branched/town1.json",
         "branched/town2.json",
         "expert/town1.json",

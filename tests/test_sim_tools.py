@@ -351,6 +351,48 @@ def test_a_tasks_routes_do_not_depend_on_the_other_tasks_asked_for():
         assert np.array_equal(poses[("navigation", k)], poses[("navigation_dynamic", k)])
 
 
+@pytest.mark.parametrize(("town_name", "count"), [("town1", 8), ("town2", 2)])  # town2: few straight roads
+def test_validation_poses_are_never_benchmark_poses(town_name, count):
+    """Model choices are made on the validation poses: none is the same start-goal pose as one the
+    benchmark drives (up to the full profile's 50 per task), and each is driven once, under the
+    weathers in turn."""
+    from lerobot_cil.sim.tasks import TASKS, fits_task, same_pose, task_poses
+    from lerobot_cil.sim.town import make_town
+    from lerobot_cil.sim.weather import TRAIN_WEATHERS
+
+    town = make_town(town_name)
+    tasks = ("straight", "one_turn", "navigation")
+    val = benchmark.benchmark_plan(town, tasks, count, 0, ("train",), "validation")
+    assert len(val) == 3 * count and len({e.route_id for e in val}) == 3 * count
+    for task in tasks:
+        rng = np.random.default_rng([0, TASKS.index(task)])
+        test = task_poses(town, task, benchmark.BENCHMARK_POSE_POOL, rng, at_most=True)
+        # the pool holds the benchmark's own poses ...
+        bench = [e.route for e in benchmark.benchmark_plan(town, (task,), 2, 0, ("clear_noon",))]
+        assert all(any(np.array_equal(b.path.points, t.path.points) for t in test) for b in bench)
+        # ... and no validation pose is one of them
+        assert not any(same_pose(v.route, t) for v in val if v.task == task for t in test)
+    assert all(fits_task(town, e.task, e.route.roads) for e in val)
+    straight = [e.weather for e in val if e.task == "straight"]
+    assert straight == [TRAIN_WEATHERS[k % len(TRAIN_WEATHERS)] for k in range(count)]
+    again = benchmark.benchmark_plan(town, tasks, count, 0, ("train",), "validation")
+    assert all(
+        np.array_equal(a.route.path.points, b.route.path.points) for a, b in zip(val, again, strict=True)
+    )
+
+
+def test_benchmark_cli_drives_the_validation_poses(tmp_path):
+    output = tmp_path / "val.json"
+    argv = ["--town=town1", "--expert", "--tasks=straight", "--weathers=train", "--episodes_per_task=2"]
+    assert benchmark.main([*argv, "--poses=validation", f"--output={output}"]) == 0
+    result = json.loads(output.read_text())
+    assert result["settings"]["poses"] == "validation"
+    assert [e["route_id"] for e in result["episodes"]] == ["val-straight-000", "val-straight-001"]
+    assert all(e["success"] for e in result["episodes"])
+    with pytest.raises(SystemExit):
+        benchmark.main([*argv, "--poses=test", f"--output={output}"])
+
+
 def test_collect_with_workers_makes_the_same_dataset(tmp_path):
     """--workers=2: two processes, shards merged by LeRobot's aggregation, the same frames."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

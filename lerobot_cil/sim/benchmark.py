@@ -14,6 +14,10 @@ success % per task, per weather and pooled, and km driven per infraction (collis
 vehicle / pedestrian / static object, opposite lane, sidewalk), counted as onsets with 1 s of
 hysteresis; as a table, a JSON file (one record per episode) and a top-down map of the routes.
 Policies drive with float32 batch-1 inference unless `--policy.dtype` says otherwise.
+
+`--poses=validation` drives other start-goal poses of the same tasks, none the same pose as a
+benchmark pose of this seed, each once under the weathers in turn: make model and recipe choices
+on those (as `lerobot-cil reproduce` picks its checkpoints), and keep the benchmark for the end.
 """
 
 import argparse
@@ -93,23 +97,68 @@ class Episode:
         }
 
 
-def benchmark_plan(
-    town: Town, tasks: tuple[str, ...], episodes_per_task: int, seed: int, splits: tuple[str, ...]
-) -> list[EpisodeSpec]:
-    """Every episode of the benchmark. A task's poses depend only on the seed, the town and the
-    pose set (not on which other tasks are asked for), so every agent drives the same ones; as in
-    CoRL2017 the weathers are the outer loop and navigation_dynamic reuses the navigation poses."""
-    poses: dict[str, list[Route]] = {}
+POSE_SETS = ("benchmark", "validation")
+# The most poses per set any reproduction benchmarks (the `full` profile's 50): validation poses
+# are drawn apart from the first this many benchmark poses of the same seed (or all there are),
+# which include every benchmark of up to that many poses (the draws come in the same order).
+BENCHMARK_POSE_POOL = 50
+VALIDATION_STREAM = 1  # the validation poses' own random stream, beside the benchmark's
+
+
+def task_pose_sets(
+    town: Town, tasks: tuple[str, ...], episodes_per_task: int, seed: int, poses: str = "benchmark"
+) -> dict[str, list[Route]]:
+    """The start-goal poses of each pose set the tasks need. A task's poses depend only on the
+    seed, the town and the pose set (not on which other tasks are asked for), so every agent
+    drives the same ones. `poses="validation"`: others, from their own random stream, none the
+    same pose as any benchmark pose of this seed: what model choices are made on, so that the
+    benchmark stays a test."""
+    if poses not in POSE_SETS:
+        raise ValueError(f"poses must be one of {', '.join(POSE_SETS)}, got {poses!r}")
+    sets: dict[str, list[Route]] = {}
     for task in tasks:
         key = pose_set(task)
-        if key not in poses:
-            rng = np.random.default_rng([seed, TASKS.index(key)])
-            poses[key] = task_poses(town, key, episodes_per_task, rng)
-    plan = []
+        if key in sets:
+            continue
+        if poses == "benchmark":
+            sets[key] = task_poses(
+                town, key, episodes_per_task, np.random.default_rng([seed, TASKS.index(key)])
+            )
+        else:
+            pool_rng = np.random.default_rng([seed, TASKS.index(key)])
+            test = task_poses(town, key, BENCHMARK_POSE_POOL, pool_rng, at_most=True)
+            rng = np.random.default_rng([seed, TASKS.index(key), VALIDATION_STREAM])
+            sets[key] = task_poses(town, key, episodes_per_task, rng, avoid=tuple(test))
+    return sets
+
+
+def benchmark_plan(
+    town: Town,
+    tasks: tuple[str, ...],
+    episodes_per_task: int,
+    seed: int,
+    splits: tuple[str, ...],
+    poses: str = "benchmark",
+) -> list[EpisodeSpec]:
+    """Every episode of the benchmark, or of the validation (`poses`). In the benchmark, as in
+    CoRL2017, every pose is driven under every weather, the weathers the outer loop, and
+    navigation_dynamic reuses the navigation poses. In the validation every pose is driven once,
+    under the weathers in turn: as many poses as a benchmark of the same cost has episodes,
+    because what a model choice needs is many places, not one place under many skies."""
+    sets = task_pose_sets(town, tasks, episodes_per_task, seed, poses)
     # Each weather once, even if two entries name it ("train,clear_noon").
-    for weather_name in dict.fromkeys(w for split in splits for w in weather_names(split)):
+    weathers = list(dict.fromkeys(w for split in splits for w in weather_names(split)))
+    plan = []
+    if poses == "validation":
         for task in tasks:
-            for k, route in enumerate(poses[pose_set(task)]):
+            for k, route in enumerate(sets[pose_set(task)]):
+                name = weathers[(k + TASKS.index(task)) % len(weathers)]
+                route_id = f"val-{pose_set(task)}-{k:03d}"
+                plan.append(EpisodeSpec(task, route, route_id, name, split_of(name), seed * 100_003 + k))
+        return plan
+    for weather_name in weathers:
+        for task in tasks:
+            for k, route in enumerate(sets[pose_set(task)]):
                 route_id = f"{pose_set(task)}-{k:03d}"
                 seed_k = seed * 100_003 + k
                 plan.append(EpisodeSpec(task, route, route_id, weather_name, split_of(weather_name), seed_k))
@@ -154,6 +203,7 @@ def benchmark(
     route_transform=None,
     desc: str | None = None,
     workers: int = 1,
+    poses: str = "benchmark",
 ) -> list[Episode]:
     """Every episode of the plan, driven by `agent`, in plan order; `route_transform(town, route)`
     may shorten the routes (the tiny reproduction profile). With `workers` > 1 the episodes are
@@ -163,7 +213,7 @@ def benchmark(
     from dataclasses import replace
 
     town = make_town(town_name, **(town_overrides or {}))
-    plan = benchmark_plan(town, tasks, episodes_per_task, seed, splits)
+    plan = benchmark_plan(town, tasks, episodes_per_task, seed, splits, poses)
     if route_transform is not None:
         plan = [replace(spec, route=route_transform(town, spec.route)) for spec in plan]
     bar = tqdm(total=len(plan), desc=desc or f"Benchmark {town_name}", unit="episode")
@@ -369,6 +419,7 @@ def run(
     extra_settings: dict | None = None,
     desc: str | None = None,
     workers: int = 1,
+    poses: str = "benchmark",
 ) -> dict:
     """Benchmarks `agent` (in `workers` processes) and writes OUTPUT (JSON) and its map: what
     `lerobot-cil benchmark` and `lerobot-cil reproduce` both do."""
@@ -377,6 +428,7 @@ def run(
         "agent": agent.name,
         "episodes_per_task": episodes_per_task,
         "seed": seed,
+        "poses": poses,
         "tasks": list(tasks),
         "weathers": list(splits),
         "fps": fps,
@@ -385,7 +437,18 @@ def run(
         **(extra_settings or {}),
     }
     episodes = benchmark(
-        town_name, agent, episodes_per_task, seed, splits, tasks, fps, None, route_transform, desc, workers
+        town_name,
+        agent,
+        episodes_per_task,
+        seed,
+        splits,
+        tasks,
+        fps,
+        None,
+        route_transform,
+        desc,
+        workers,
+        poses,
     )
     return write_results(output, make_town(town_name), settings, episodes)
 
@@ -420,6 +483,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--tasks", default=",".join(TASKS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--poses",
+        default="benchmark",
+        choices=POSE_SETS,
+        help="benchmark: the test poses; validation: others, none the same as a benchmark pose of this "
+        "seed, each driven once under the weathers in turn (make model choices on these)",
+    )
     parser.add_argument(
         "--workers",
         type=int,
@@ -475,6 +545,7 @@ def main(argv: list[str] | None = None) -> int:
         args.split_list,
         args.task_list,
         workers=args.workers,
+        poses=args.poses,
     )
     print(table(result["results"]))
     print(f"results: {output}  map: {result['map']}")

@@ -156,20 +156,39 @@ def task_route(town: Town, task: str, rng: np.random.Generator) -> Route:
 DISTINCT_M = 5.0  # two poses whose starts and goals are both this close are the same pose
 
 
-def task_poses(town: Town, task: str, count: int, rng: np.random.Generator) -> list[Route]:
-    """`count` distinct start-goal poses of a task (no two whose starts and goals are both within
-    DISTINCT_M of each other), drawn from `rng`."""
+def same_pose(a: Route, b: Route) -> bool:
+    """Whether two routes start and end within DISTINCT_M of each other: one start-goal pose."""
+    return bool(
+        np.linalg.norm(a.path.points[0] - b.path.points[0]) < DISTINCT_M
+        and np.linalg.norm(a.goal - b.goal) < DISTINCT_M
+    )
+
+
+def task_poses(
+    town: Town,
+    task: str,
+    count: int,
+    rng: np.random.Generator,
+    avoid: tuple[Route, ...] = (),
+    at_most: bool = False,
+) -> list[Route]:
+    """`count` distinct start-goal poses of a task (no two the `same_pose`), none the same pose
+    as one in `avoid`, drawn from `rng` (`at_most`: or as many as 100 draws a pose find). The
+    draws come in the same order for any count, so fewer poses are the first of more."""
     poses: list[Route] = []
     for _ in range(100 * count):
         if len(poses) == count:
             return poses
         route = task_route(town, task, rng)
-        if not any(
-            np.linalg.norm(route.path.points[0] - p.path.points[0]) < DISTINCT_M
-            and np.linalg.norm(route.goal - p.goal) < DISTINCT_M
-            for p in poses
-        ):
+        if not any(same_pose(route, p) for p in (*poses, *avoid)):
             poses.append(route)
+    if at_most:
+        return poses
+    if avoid:
+        raise ValueError(
+            f"{town.name} has only {len(poses)} {task} start-goal poses that are not benchmark poses "
+            "and could be found; ask for fewer"
+        )
     raise ValueError(
         f"{town.name} has only {len(poses)} distinct {task} start-goal poses that could be found; "
         f"ask for fewer (--episodes_per_task)"
