@@ -30,11 +30,12 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
 - `quick`: a 2-core CPU in about an hour; far below the paper's scale (5 k frames, 900 steps of
   batch 32 with lighter dropout, 4 straight and 4 one-turn poses per town, each under the 4
   training weathers), so expect the ordering of the rows to be noisy.
-- `standard`: the experiment for a 2-core CPU, 93 minutes measured on a quiet one (sized by the
-  arithmetic above it; recipes/RESULTS.md has the run):
-  3 x 14 k frames, 1,500 steps of batch 32 per row, 6 poses per task (straight, one_turn,
-  navigation) and town, each under all 6 weathers: 108 episodes per row and town, enough for
-  per-town 95 % intervals of at most +-9.3 points and paired tests of the paper's claims.
+- `standard`: the experiment for a 2-core CPU (sized by the arithmetic above it;
+  recipes/RESULTS.md has the runs): 3 x 81 k frames of junction routes (at least 150 left,
+  straight and right traversals each), 1,500 steps of batch 32 per row, every 500th step's
+  checkpoint validated on 18 validation poses, 6 poses per task (straight, one_turn, navigation)
+  and town, each under all 6 weathers: 108 episodes per row and town, enough for per-town 95 %
+  intervals of at most +-9.3 points and paired tests of the paper's claims.
 - `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps),
   7 x 100 k steps of batch 120, 50 navigation poses with traffic per town and row under the 4
   training weathers. Duration,
@@ -140,12 +141,14 @@ class Profile:
 #   4 poses each per town under the 4 training weathers (CoRL2017's protocol: every pose under
 #   every weather), 32 episodes per town: ~3 s each, 7 rows x 2 towns x 32 x 3 s = 22 min at worst;
 # total about an hour.
-# `standard` (a quiet 2-core CPU, under the 150-minute cap with room for the 1.5-2x swings of a
-# shared machine), from rates measured on this project's 2-core Xeon (AMX-BF16):
-# - data: 3 datasets x 48 episodes x <= 300 frames (<= 14.4 k frames each, 3x quick's), written
-#   as PNG frames: lerobot-train at batch 32 read them at ~160 samples/s against ~60 from AV1
-#   video through PyAV (no system FFmpeg), side by side on the same 1,761 frames; collection
-#   ~75 frames/s per process, two processes: ~5 min;
+# `standard` (a quiet 2-core CPU, under the 150-minute cap), from rates measured on this
+# project's 2-core Xeon (AMX-BF16) and, for the data, on a 2-core EPYC (AVX-512 BF16):
+# - data: 3 datasets x 270 junction-route episodes x <= 300 frames (81 k frames each): the first
+#   size with at least 150 traversals of each of left, straight and right (182 / 209 / 177 at
+#   seed 0; 48 random routes held 26 / 30 / 49), written as PNG frames: lerobot-train at batch
+#   32 read them at ~160 samples/s against ~60 from AV1 video through PyAV (no system FFmpeg),
+#   side by side on the same 1,761 frames; collection 108 frames/s in two processes: 12.5 min a
+#   dataset, 37 min (the 48-episode datasets took 5.6 min in all);
 # - training: every row 1,500 steps of batch 32 (48 k samples, ~3 passes), the same dropout as
 #   quick (chosen on quick's runs, before any standard benchmark), bfloat16 compiled: ~0.2 s a
 #   step plus ~40 s of start-up and compile per row: 7 x 340 s = 40 min;
@@ -155,7 +158,8 @@ class Profile:
 #   steps per pose and weather (navigation ~1,100 of them, ~330 m routes); 2 processes running
 #   the float32 graph in onnxruntime on one thread each went at ~280 steps/s (torch on 2 threads
 #   in one process: ~140), so 7 rows x 72 x 1,600 steps + the expert ~ 0.86 M steps ~ 51 min;
-# total about 95 minutes.
+# - validation: 3 checkpoints x 7 rows x 18 episodes (~600 steps each) ~ 0.23 M steps ~ 14 min;
+# total about 140 minutes (the 48-episode profile measured 93).
 SHORT_RUN_DROPOUT = ("--policy.conv_dropout=0.0", "--policy.fc_dropout=0.3", "--policy.branch_dropout=0.3")
 PROFILES: dict[str, Profile] = {
     "tiny": Profile(
@@ -204,7 +208,7 @@ PROFILES: dict[str, Profile] = {
     "standard": Profile(
         "standard",
         rows=ROWS,
-        episodes=48,
+        episodes=270,
         max_steps=300,
         cameras="center,left,right",
         video=False,  # PNG frames: 2.7x the training samples/s of AV1 video through PyAV (below)
@@ -492,7 +496,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="quick",
         choices=list(PROFILES),
         help="tiny: the test's seconds; quick: a 2-core CPU, under an hour; standard: a 2-core CPU, "
-        "93 minutes measured, 108 paired episodes per town; full: the paper's scale, a GPU",
+        "about 140 minutes, 108 paired episodes per town; full: the paper's scale, a GPU",
     )
     parser.add_argument("--output", required=True, help="folder for data, runs, results (reused to resume)")
     parser.add_argument("--rows", default=None, help=f"comma-separated, from {','.join(ROWS)}")
