@@ -1,8 +1,9 @@
 """The main job: collect -> train -> evaluate, in the embedded simulator, with the stock tools.
 
-1. `lerobot-cil collect`: the scripted expert drives random routes in `town1` under the training
-   weathers, with the paper's triangular steering noise 10 % of the time, one process per core; a
-   LeRobot dataset with three cameras, stored as PNG frames (`--video=true`: AV1 video).
+1. `lerobot-cil collect`: the scripted expert drives junction routes (left, straight and right
+   about equally often) in `town1` under the training weathers, with the paper's triangular
+   steering noise 10 % of the time, one process per core; a LeRobot dataset with three cameras,
+   stored as PNG frames (`--video=true`: AV1 video).
 2. The stock `lerobot-train` (a subprocess) trains `cil_branched` on it.
 3. `lerobot-cil benchmark` drives the trained policy on the CoRL2017-style routes in `town1` and
    in the unseen `town2`, under training and held-out weathers, next to the expert as the ceiling:

@@ -149,6 +149,43 @@ def test_training_curve_recovers_exact_steps_past_1k(tmp_path):
     assert [s for s, _ in training_curve(log, log_freq=25)] == list(range(975, 1501, 25))
 
 
+def test_the_benchmark_drives_the_checkpoint_validation_chose(tmp_path):
+    """Not the last one: the earlier step wins on validation here; a validation made with other
+    settings (another model's) does not count."""
+    import argparse
+
+    profile = reproduce.PROFILES["standard"]
+    args = argparse.Namespace(benchmark_dtype="float32", benchmark_backend="onnxruntime", seed=0)
+    run = tmp_path / "train" / "branched"
+    successes = {500: 2, 1000: 3, 1500: 1}
+    for step, k in successes.items():
+        model = run / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        model.mkdir(parents=True)
+        (model / "model.safetensors").write_bytes(f"weights of step {step}".encode())
+        settings = reproduce.benchmark_settings(
+            "town1", model, profile, 0, "float32", "onnxruntime", "validation"
+        )
+        if step == 1500:
+            settings = {**settings, "model": "another model"}  # stale: must be ignored
+            k = 4
+        val = tmp_path / "val" / "branched" / f"{step:06d}.json"
+        val.parent.mkdir(parents=True, exist_ok=True)
+        val.write_text(json.dumps({"settings": settings, "episodes": [{"success": i < k} for i in range(4)]}))
+    (run / "checkpoints" / "last").symlink_to("001500")
+    chosen = reproduce.choose_checkpoint(tmp_path, profile, args, "branched")
+    assert chosen == run / "checkpoints" / "001000" / "pretrained_model"
+    choice = json.loads((tmp_path / "val" / "branched" / "choice.json").read_text())
+    assert choice["step"] == 1000 and set(choice["validation"]) == {"500", "1000"}
+    assert reproduce.chosen_checkpoint(tmp_path, "branched") == chosen
+    targets = reproduce.benchmark_targets(tmp_path, profile, args, ("branched",))
+    assert {t[4] for t in targets if t[0] == "branched"} == {chosen}
+    # A tie goes to the later checkpoint.
+    (tmp_path / "val" / "branched" / "000500.json").write_text(
+        (tmp_path / "val" / "branched" / "000500.json").read_text().replace("false", "true", 1)
+    )
+    assert reproduce.choose_checkpoint(tmp_path, profile, args, "branched") == chosen
+
+
 def test_wilson_interval_on_known_values():
     # Wilson (1927) / Newcombe (1998), 95 %: 20 of 32 -> [45.3, 77.1]; 0 of 32 -> [0, 10.7]
     lo, hi = wilson_interval(20, 32)

@@ -1,6 +1,7 @@
 """The simulator's tools end to end: collect -> stock LeRobotDataset -> stock lerobot-train ->
 stock lerobot-eval on env type `cil_town`, and the CoRL2017-style benchmark."""
 
+import itertools
 import json
 import os
 import subprocess
@@ -72,6 +73,30 @@ def test_collected_dataset_loads_with_stock_lerobot_dataset(sim_dataset):
     assert stats["standstill_frames"] == {"wait": int(at_rest.sum()) - go, "go": go}
     assert stats["standstill_share"] == pytest.approx(float(at_rest.float().mean()))
     assert set(stats["junction_traversals"]) == {"left", "straight", "right"}
+    assert stats["collected_with"] == {
+        "town": "town1", "routes": "junctions", "seed": 0, "noise_fraction": 0.3, "max_steps": 12, "fps": 10
+    }  # fmt: skip
+
+
+def test_junction_traversals_count_each_turn_of_the_route_once():
+    from lerobot_cil.sim.tasks import junction_route
+    from lerobot_cil.sim.town import make_town
+
+    town = make_town("town1")
+    route = junction_route(town, np.random.default_rng(1), 200.0)
+    assert len(route.turns) >= 3
+    totals = collect.empty_totals()
+    s = np.linspace(0.0, route.path.length, 400)  # progress in steps of about half a metre
+    for before, after in itertools.pairwise(s):
+        collect.count_traversals(totals, route, float(before), float(after))
+    wanted = {name: sum(COMMAND_NAMES[c] == name for _, c, _, _ in route.turns) for name in COMMAND_NAMES[1:]}
+    assert collect.dataset_stats(totals)["junction_traversals"] == wanted
+    # standing still, or stopping short of a junction's exit, traverses nothing
+    empty = collect.empty_totals()
+    _, _, s_enter, s_exit = route.turns[0]
+    collect.count_traversals(empty, route, s_enter, s_exit - 0.1)
+    collect.count_traversals(empty, route, s_exit - 0.1, s_exit - 0.1)
+    assert sum(collect.dataset_stats(empty)["junction_traversals"].values()) == 0
 
 
 def test_collect_refuses_bad_flags(tmp_path, capsys):

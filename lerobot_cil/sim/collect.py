@@ -280,7 +280,7 @@ def collect(settings: CollectSettings, root: str | Path, episodes: int, workers:
     workers = max(1, min(workers, episodes))
     if workers == 1:
         totals = _collect_episodes(settings, root, range(episodes))
-        write_stats(root, totals)
+        write_stats(root, totals, settings)
         return totals
     import multiprocessing
 
@@ -315,12 +315,17 @@ def collect(settings: CollectSettings, root: str | Path, episodes: int, workers:
     parts = [json.loads(r.with_name(r.name + ".totals.json").read_text()) for r in roots]
     shutil.rmtree(shards)
     totals = {key: sum(part[key] for part in parts) for key in parts[0]}
-    write_stats(root, totals)
+    write_stats(root, totals, settings)
     return totals
 
 
-def write_stats(root: Path, totals: dict[str, int]) -> None:
-    (root / "meta" / STATS_FILE).write_text(json.dumps(dataset_stats(totals), indent=2))
+def write_stats(root: Path, totals: dict[str, int], settings: CollectSettings) -> None:
+    """meta/cil_collect.json: what the frames hold, and the settings that made them."""
+    made_with = {
+        k: getattr(settings, k) for k in ("town", "routes", "seed", "noise_fraction", "max_steps", "fps")
+    }
+    stats = {**dataset_stats(totals), "collected_with": made_with}
+    (root / "meta" / STATS_FILE).write_text(json.dumps(stats, indent=2))
 
 
 def read_stats(root: str | Path) -> dict | None:
