@@ -36,9 +36,10 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
   checkpoint validated on 18 validation poses, 6 poses per task (straight, one_turn, navigation)
   and town, each under all 6 weathers: 108 episodes per row and town, enough for per-town 95 %
   intervals of at most +-9.3 points and paired tests of the paper's claims.
-- `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps),
-  7 x 100 k steps of batch 120, 50 navigation poses with traffic per town and row under the 4
-  training weathers. Duration,
+- `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps: 60
+  junction-route episodes of 1,200 frames, which such routes fill), 7 x 100 k steps of batch
+  120, every 10 k-step checkpoint validated on 20 navigation poses with traffic, 50 navigation
+  poses with traffic per town and row under the 4 training weathers. Duration,
   from the figures measured on a 2-core CPU: collection 3 x 72 k frames at ~70 frames/s ≈ 50 min;
   benchmark 7 policies x 2 towns x 200 episodes of ~500 (reached) to ~1300 (timed out) steps at
   ~100 steps/s (rendering is on the CPU; the quick run's routes without traffic went at ~150)
@@ -128,7 +129,7 @@ class Profile:
 # (bfloat16) plus ~20 s of start-up per run, the policy benchmark at ~150 steps/s in one process
 # (measured before benchmarks ran 2 at a time: torch on one thread each, ~1.5x that).
 # - data: 3 datasets (town1, the same plus goal columns, no noise) x 16 episodes x <= 300 frames
-#   (random routes average ~450 frames, so most are cut at 300) = <= 4 800 frames each, ~3.5 min;
+#   (routes are longer than 300 frames, so most are cut there) = <= 4 800 frames each, ~3.5 min;
 # - training: 7 rows x 900 steps x 0.3 s = 32 min, plus 2.3 min of start-up; 900 x 32 = 29 k
 #   samples, six passes over the data;
 # - regularization: the paper's dropout (20 % after every conv layer, 50 % after every FC layer)
@@ -149,7 +150,7 @@ class Profile:
 #   32 read them at ~160 samples/s against ~60 from AV1 video through PyAV (no system FFmpeg),
 #   side by side on the same 1,761 frames; collection 108 frames/s in two processes: 12.5 min a
 #   dataset, 37 min (the 48-episode datasets took 5.6 min in all);
-# - training: every row 1,500 steps of batch 32 (48 k samples, ~3 passes), the same dropout as
+# - training: every row 1,500 steps of batch 32 (48 k samples, 0.6 passes), the same dropout as
 #   quick (chosen on quick's runs, before any standard benchmark), bfloat16 compiled: ~0.2 s a
 #   step plus ~40 s of start-up and compile per row: 7 x 340 s = 40 min;
 # - benchmark: straight, one_turn and navigation, 6 poses each per town under all 6 weathers
@@ -204,6 +205,7 @@ PROFILES: dict[str, Profile] = {
         weathers=("train",),
         episodes_per_task=4,
         train_args=SHORT_RUN_DROPOUT,
+        validation_poses=0,  # one checkpoint (save_freq None): nothing to choose between
     ),
     "standard": Profile(
         "standard",
@@ -229,7 +231,7 @@ PROFILES: dict[str, Profile] = {
     "full": Profile(
         "full",
         rows=ROWS,
-        episodes=160,
+        episodes=60,
         max_steps=1200,
         cameras="center,left,right",
         video=True,
@@ -244,6 +246,8 @@ PROFILES: dict[str, Profile] = {
         tasks=("navigation_dynamic",),
         weathers=("train",),
         episodes_per_task=50,
+        validation_tasks=("navigation_dynamic",),
+        validation_poses=20,
     ),
 }
 

@@ -329,6 +329,7 @@ def table_markdown(results: dict[str, Any]) -> str:
                     for k, v in choice["validation"].items()
                 )
                 lines.append(f"- {results['agents'][agent]['label']}: {steps}")
+        lines.append("")
     if results["timings_s"]:
         spent = ", ".join(f"{k} {v / 60:.1f} min" for k, v in results["timings_s"].items())
         lines.append(f"Wall time (all runs in this folder): {spent}.")

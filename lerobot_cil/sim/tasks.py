@@ -222,8 +222,8 @@ JUNCTION_COMMANDS = (LEFT, STRAIGHT, RIGHT)
 
 def junction_route(town: Town, rng: np.random.Generator, length: float) -> Route:
     """A training route of about `length` metres that is dense in junction decisions: it starts
-    at most one lane before an intersection and, at every intersection, takes the move whose
-    command this route has taken least so far (ties drawn at random), so left, straight and right
+    on a random lane and, at every intersection, takes the move whose command this route has
+    taken least so far (ties drawn at random), so left, straight and right
     come out about equally often whatever the town's mix of junction shapes. Random start-goal
     routes (`random_route`) are shortest paths: they go straight or follow most of the time, and
     a short episode of one holds about two junctions, rarely a left turn."""
