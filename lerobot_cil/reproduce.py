@@ -148,8 +148,8 @@ class Profile:
 #   size with at least 150 traversals of each of left, straight and right (182 / 209 / 177 at
 #   seed 0; 48 random routes held 26 / 30 / 49), written as PNG frames: lerobot-train at batch
 #   32 read them at ~160 samples/s against ~60 from AV1 video through PyAV (no system FFmpeg),
-#   side by side on the same 1,761 frames; collection 108 frames/s in two processes: 12.5 min a
-#   dataset, 37 min (the 48-episode datasets took 5.6 min in all);
+#   side by side on the same 1,761 frames; collection ~100 frames/s in two processes: 12.5-13.9
+#   min a dataset, ~42 min (the 48-episode datasets took 5.6 min in all);
 # - training: every row 1,500 steps of batch 32 (48 k samples, 0.6 passes), the same dropout as
 #   quick (chosen on quick's runs, before any standard benchmark), bfloat16 compiled: ~0.2 s a
 #   step plus ~40 s of start-up and compile per row: 7 x 340 s = 40 min;
@@ -159,8 +159,9 @@ class Profile:
 #   steps per pose and weather (navigation ~1,100 of them, ~330 m routes); 2 processes running
 #   the float32 graph in onnxruntime on one thread each went at ~280 steps/s (torch on 2 threads
 #   in one process: ~140), so 7 rows x 72 x 1,600 steps + the expert ~ 0.86 M steps ~ 51 min;
-# - validation: 3 checkpoints x 7 rows x 18 episodes (~600 steps each) ~ 0.23 M steps ~ 14 min;
-# total about 140 minutes (the 48-episode profile measured 93).
+# - validation: 3 checkpoints x 7 rows x 18 episodes, ~1.7 min a row measured: ~12 min;
+# total about 130-150 minutes (the 48-episode profile measured 93; branched alone, on a 2-core
+# EPYC with AVX-512 BF16: 28 min).
 SHORT_RUN_DROPOUT = ("--policy.conv_dropout=0.0", "--policy.fc_dropout=0.3", "--policy.branch_dropout=0.3")
 PROFILES: dict[str, Profile] = {
     "tiny": Profile(
@@ -500,7 +501,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="quick",
         choices=list(PROFILES),
         help="tiny: the test's seconds; quick: a 2-core CPU, under an hour; standard: a 2-core CPU, "
-        "about 140 minutes, 108 paired episodes per town; full: the paper's scale, a GPU",
+        "about 130-150 minutes, 108 paired episodes per town; full: the paper's scale, a GPU",
     )
     parser.add_argument("--output", required=True, help="folder for data, runs, results (reused to resume)")
     parser.add_argument("--rows", default=None, help=f"comma-separated, from {','.join(ROWS)}")
