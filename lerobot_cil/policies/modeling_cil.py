@@ -409,10 +409,10 @@ class CILPolicy(PreTrainedPolicy):
         at_rest = self._speed_m_s(batch) < self.config.standstill_speed
         go = at_rest & (throttle > 0)
         self.standstill_counts += torch.stack([(at_rest & ~go).sum(), go.sum()]).to(self.standstill_counts)
-        waiting, moving_off = self.standstill_counts.tolist()
-        if moving_off == 0 or not bool(go.any()):
-            return weights
-        factor = min(max(waiting / moving_off, 1.0), self.config.standstill_max_weight)
+        # In tensors, so that a GPU step never waits for the counts; a batch without a moving-off
+        # frame keeps its weights (renormalized: the same up to rounding).
+        waiting, moving_off = self.standstill_counts
+        factor = (waiting / moving_off.clamp(min=1.0)).clamp(1.0, self.config.standstill_max_weight)
         weights = torch.where(go, weights * factor, weights)
         return weights / weights.sum()
 

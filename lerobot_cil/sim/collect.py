@@ -52,7 +52,7 @@ from lerobot_cil.sim.world import GOAL_COLUMNS, Simulation
 NOISE_KEY = "noise.steering"
 TASK_TEXT = "drive to the goal, following the navigation commands"
 ROUTES = ("junctions", "random")
-STANDSTILL_SPEED = 0.5  # m/s: below it the car stands (as the benchmark's "never moved")
+STANDSTILL_SPEED = 0.5  # m/s: below it the car stands (the policy's standstill_speed default)
 STATS_FILE = "cil_collect.json"  # in the dataset's meta/
 # How far a junction route reaches, per second of the episode: about the expert's mean speed
 # with the slowing for turns (its cruise is 7 m/s).
