@@ -77,6 +77,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.truck.corrections",
         "a truck rollout as training data: the driver's sticks as action on takeover frames",
     ),
+    "repair-dataset": (
+        "lerobot_cil.recording.repair",
+        "a LeRobot dataset left by a crash, back to its longest verified prefix of complete episodes",
+    ),
+    "power-cut-test": (
+        "lerobot_cil.recording.power_cut",
+        "SIGKILL a real recording at random moments; count the saved episodes that survive",
+    ),
     "truck-check": (
         "lerobot_cil.truck.preflight",
         "the truck's preflight check with the robot's flags: PASS/FAIL per check, with the fix",

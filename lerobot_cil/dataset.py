@@ -49,8 +49,13 @@ def create_dataset(
     robot_type: str,
     use_videos: bool = True,
 ):
-    """A new LeRobot dataset at `root`; refuses to overwrite an existing one."""
+    """A new LeRobot dataset at `root`, durable (every saved episode survives a kill); refuses to
+    overwrite an existing one."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_cil.recording.durable import install
+
+    install()
 
     root = Path(root)
     if root.exists() and any(root.iterdir()):

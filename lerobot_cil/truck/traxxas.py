@@ -36,6 +36,7 @@ from lerobot_cil.contract import (
 from lerobot_cil.noise import TriangularSteeringNoise
 from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
+from lerobot_cil.recording.durable import install as durable_recording
 from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
 from lerobot_cil.truck.pause_sentinel import PauseSentinel, pause_sentinel
 from lerobot_cil.truck.pwm import (
@@ -274,6 +275,8 @@ class TraxxasRobot(Robot):
     def __init__(self, config: TraxxasRobotConfig):
         super().__init__(config)
         self.config = config
+        # lerobot-record makes the robot before the dataset: what it records survives a power cut.
+        durable_recording()
         self.cameras = make_cameras_from_configs(config.cameras)
         ch = config.channels
         self._neutral = {ch.steering: config.steering_pwm.centre, ch.throttle: config.throttle_pwm.centre}
