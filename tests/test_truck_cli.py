@@ -3,6 +3,7 @@
 UDP) and the frame server (LeRobot's own `zmq` cameras), writing real datasets.
 """
 
+import errno
 import math
 import os
 import signal
@@ -19,6 +20,8 @@ pytest.importorskip(
 
 from lerobot_cil.contract import CAMERA_NAMES
 from lerobot_cil.drive_report import report
+from lerobot_cil.recording.durable import SAVE_JOURNAL_ENV
+from lerobot_cil.recording.power_cut import journal, load_episodes
 from lerobot_cil.truck.fake_autopilot import FakeRover
 from lerobot_cil.truck.frame_server import FrameServer, pattern_source
 from lerobot_cil.truck.pwm import ChannelCalibration
@@ -368,3 +371,130 @@ def test_rollout_takeover_frames_become_the_drivers_corrections(truck, recorded,
     action = np.stack([kept[i]["action"].numpy() for i in range(len(kept))])
     np.testing.assert_allclose(action[~human], recorded_action[~human], atol=1e-6)  # the policy's
     np.testing.assert_allclose(action[human], sticks[human], atol=1e-6)
+
+
+def record_command(
+    rover: FakeRover, frames: FrameServer, root: Path, episodes: int, *extra: str
+) -> list[str]:
+    args = [
+        *robot_args(rover, frames),
+        "--teleop.type=traxxas_rc",
+        f"--teleop.mavlink_url=udpout:127.0.0.1:{rover.port}",
+        "--dataset.repo_id=local/truck_power_cut",
+        f"--dataset.root={root}",
+        f"--dataset.num_episodes={episodes}",
+        "--dataset.episode_time_s=2",
+        "--dataset.reset_time_s=0",
+        "--dataset.fps=15",
+        "--dataset.single_task=drive",
+        "--dataset.push_to_hub=false",
+        "--dataset.streaming_encoding=false",
+        "--play_sounds=false",
+        *extra,
+    ]
+    if PLAIN:
+        return [str(BIN / "lerobot-record"), *args]
+    main = "import lerobot_cil.truck; from lerobot.scripts.lerobot_record import main; main()"
+    return [sys.executable, "-c", main, *args]
+
+
+def start_recording(command: list[str], journal_path: Path) -> subprocess.Popen:
+    env = {**ENV, SAVE_JOURNAL_ENV: str(journal_path)}
+    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def wait_for_saves(proc: subprocess.Popen, journal_path: Path, saves: int, staged: Path) -> None:
+    """Until `saves` episodes were saved and the next one's first frames are staged in `staged`."""
+
+    def ready() -> bool:
+        return len(journal(journal_path)) >= saves and staged.is_dir() and any(staged.iterdir())
+
+    assert wait_until(lambda: ready() or proc.poll() is not None, 120, 0.005)
+    assert proc.poll() is None, proc.communicate()[0][-4000:]
+
+
+def test_lerobot_record_killed_keeps_its_saved_episodes_and_resumes_after_repair(truck, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rover, frames = truck
+    root, saves = tmp_path / "drive", tmp_path / "saves"
+    proc = start_recording(record_command(rover, frames, root, 4), saves)
+    try:
+        wait_for_saves(proc, saves, 1, root / "images/observation.images.center/episode-000001")
+    finally:
+        proc.kill()  # the power goes, mid-episode
+        proc.wait()
+    episodes, lengths, error = load_episodes(root)  # as the power cut left it
+    assert error is None and episodes == 1 and lengths == [journal(saves)[0][1]]
+
+    refused = subprocess.run(
+        record_command(rover, frames, root, 1, "--resume=true"), capture_output=True, text=True, env=ENV
+    )
+    assert refused.returncode != 0
+    assert f"lerobot-cil repair-dataset --dataset.root={root}" in refused.stdout + refused.stderr
+    cli("lerobot-cil", "lerobot_cil.cli", "repair-dataset", f"--dataset.root={root}")
+    cli(
+        "lerobot-record",
+        "lerobot.scripts.lerobot_record",
+        *record_command(rover, frames, root, 1, "--resume=true")[1:],
+    )
+    dataset = LeRobotDataset("local/truck_power_cut", root=root)
+    assert dataset.num_episodes == 2
+    assert [dataset.meta.episodes[e]["episode_index"] for e in range(2)] == [0, 1]
+    assert len(dataset) == dataset.meta.episodes[1]["dataset_to_index"]  # numbered on, no gap
+    assert int(dataset[len(dataset) - 1]["episode_index"]) == 1
+    assert wait_until(lambda: rover.overridden() == [], 1.0)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 64 MB tmpfs of its own, to fill up or remount read-only under a running recording."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(mount)]).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def fill(disk: Path) -> None:
+    with open(disk / "filler", "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * (1 << 20))
+                f.flush()
+        except OSError as exc:
+            assert exc.errno == errno.ENOSPC
+
+
+@pytest.mark.parametrize("fault", ["disk_full", "read_only"])
+def test_a_full_or_read_only_disk_stops_recording_with_the_truck_safe(truck, small_disk, tmp_path, fault):
+    rover, frames = truck
+    root, saves = small_disk / "drive", tmp_path / "saves"
+    start = len(rover.received)
+    proc = start_recording(record_command(rover, frames, root, 5), saves)
+    try:
+        wait_for_saves(proc, saves, 1, root / "images/observation.images.center/episode-000001")
+        if fault == "disk_full":
+            fill(small_disk)
+        else:
+            subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+        output = proc.communicate(timeout=120)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode != 0, output[-3000:]
+    reason = "No space left on device" if fault == "disk_full" else "Read-only file system"
+    assert "could not save episode 1" in output and reason in output, output[-4000:]
+    assert "The 1 episode(s) saved before are intact" in output
+    # The truck's safety path ran: neutral on steering and throttle, then the overrides released.
+    assert wait_until(lambda: rover.overridden() == [], 2.0)
+    sent = [r.values for r in rover.received[start:]]
+    last_driving = [v for v in sent if v[0] not in (0, 65535)][-1]
+    assert (last_driving[0], last_driving[2]) == (1500, 1500)
+    assert sent[-1][0] == 0 and sent[-1][2] == 0
+    episodes, _, error = load_episodes(root)
+    assert error is None and episodes == 1

@@ -116,8 +116,19 @@ def _parquet_module_with(writer_class: type) -> types.ModuleType:
     return module
 
 
-def _storage_error(exc: OSError) -> bool:
-    return exc.errno in (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO, errno.EFBIG, errno.EACCES)
+def storage_problem(root: Path, exc: BaseException) -> str | None:
+    """Why the storage under `root` cannot take a save (None if it can, as far as it tells)."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO):
+        return exc.strerror or str(exc)
+    try:
+        fs = os.statvfs(root)
+    except OSError as stat_error:
+        return f"the dataset's folder is gone ({stat_error.strerror})"
+    if fs.f_flag & os.ST_RDONLY:
+        return os.strerror(errno.EROFS)
+    if fs.f_bavail * fs.f_frsize < 1 << 20:
+        return os.strerror(errno.ENOSPC)
+    return None
 
 
 def install() -> None:
@@ -197,16 +208,19 @@ def install() -> None:
         saved = self._meta.total_episodes
         try:
             save_episode(self, *args, **kwargs)
-            journal_save(saved, self._meta.total_frames)
-        except OSError as exc:
-            if not _storage_error(exc) and not isinstance(exc, FileNotFoundError):
+        except Exception as exc:
+            # A full or read-only disk shows up in many guises (a truncated PNG the image writer
+            # could only log, an encoder error): ask the storage itself.
+            reason = storage_problem(Path(self._root), exc)
+            if reason is None:
                 raise
             raise RecordingStorageError(
-                exc.errno,
-                f"could not save episode {saved} to {self._root}: {exc.strerror or exc}. "
+                errno.EIO,
+                f"could not save episode {saved} to {self._root}: {reason}. "
                 f"The {saved} episode(s) saved before are intact. Free space or remount the media "
                 f"read-write, then `{REPAIR_HINT.format(root=self._root)}` before --resume=true",
             ) from exc
+        journal_save(saved, self._meta.total_frames)
 
     finalize = Writer.finalize
 
