@@ -432,6 +432,7 @@ def test_collect_with_workers_makes_the_same_dataset(tmp_path):
     assert collect.read_stats(one.root) == collect.read_stats(two.root)  # the shards' counts add up
     assert one.num_episodes == two.num_episodes == 2 and len(one) == len(two) == 10
     assert not (tmp_path / "workers2.shards").exists()
+    assert not (tmp_path / "workers2.merging").exists()  # merged beside the root, renamed into place
     for key in ("observation.state", "action", "noise.steering", "episode_index", "frame_index"):
         a = torch.stack([one[i][key] for i in range(len(one))])
         b = torch.stack([two[i][key] for i in range(len(two))])

@@ -26,6 +26,7 @@ import functools
 import json
 import logging
 import os
+import time
 import types
 from pathlib import Path
 from typing import Any
@@ -35,7 +36,8 @@ logger = logging.getLogger(__name__)
 PARTIAL_SUFFIX = ".partial"
 # Off switch, to measure stock LeRobot beside it (`power-cut-test --durable=false`).
 DURABLE_ENV = "LEROBOT_CIL_DURABLE"
-# Where each save that returned appends "<episode> <frames>": the ground truth a kill test checks.
+# Where each save that returned appends "<episode> <total frames> <seconds the save took>": the
+# ground truth a kill test checks, and what a save costs.
 SAVE_JOURNAL_ENV = "LEROBOT_CIL_SAVE_JOURNAL"
 REPAIR_HINT = "lerobot-cil repair-dataset --dataset.root={root}"
 _INSTALLED = False
@@ -149,9 +151,9 @@ def install() -> None:
         stock_save = Writer.save_episode
 
         def journalled_save(self: Any, *args: Any, **kwargs: Any) -> None:
-            saved = self._meta.total_episodes
+            saved, started = self._meta.total_episodes, time.perf_counter()
             stock_save(self, *args, **kwargs)
-            journal_save(saved, self._meta.total_frames)
+            journal_save(saved, self._meta.total_frames, time.perf_counter() - started)
 
         Writer.save_episode = journalled_save
         _INSTALLED = True
@@ -205,7 +207,7 @@ def install() -> None:
 
     @functools.wraps(save_episode)
     def durable_save_episode(self: Any, *args: Any, **kwargs: Any) -> None:
-        saved = self._meta.total_episodes
+        saved, started = self._meta.total_episodes, time.perf_counter()
         try:
             save_episode(self, *args, **kwargs)
         except Exception as exc:
@@ -220,7 +222,7 @@ def install() -> None:
                 f"The {saved} episode(s) saved before are intact. Free space or remount the media "
                 f"read-write, then `{REPAIR_HINT.format(root=self._root)}` before --resume=true",
             ) from exc
-        journal_save(saved, self._meta.total_frames)
+        journal_save(saved, self._meta.total_frames, time.perf_counter() - started)
 
     finalize = Writer.finalize
 
@@ -272,12 +274,12 @@ def install() -> None:
     _INSTALLED = True
 
 
-def journal_save(episode: int, total_frames: int) -> None:
+def journal_save(episode: int, total_frames: int, seconds: float) -> None:
     """Note a save that returned, where $LEROBOT_CIL_SAVE_JOURNAL says (the kill test reads it)."""
     path = os.environ.get(SAVE_JOURNAL_ENV)
     if path:
         with open(path, "a") as f:
-            f.write(f"{episode} {total_frames}\n")
+            f.write(f"{episode} {total_frames} {seconds:.4f}\n")
 
 
 def refuse_unrepaired(root: Path) -> None:

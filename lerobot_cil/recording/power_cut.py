@@ -52,6 +52,9 @@ class PowerCutConfig:
     video: bool = True
     # Train 2 steps with lerobot-train on every n-th repaired dataset (0: never).
     train_every: int = 10
+    # Instead of kills: this many uninterrupted recordings each with durable and stock writers,
+    # alternating, to measure what a durable save costs.
+    cost_runs: int = 0
 
 
 @dataclass
@@ -145,10 +148,15 @@ class Recorder:
 
 def journal(path: Path) -> list[tuple[int, int]]:
     """(episode, total frames after it) for every save that returned."""
+    return [(episode, frames) for episode, frames, _ in journal_entries(path)]
+
+
+def journal_entries(path: Path) -> list[tuple[int, int, float]]:
+    """(episode, total frames after it, seconds the save took) for every save that returned."""
     if not path.exists():
         return []
     lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
-    return [(int(a), int(b)) for a, b in lines]
+    return [(int(a), int(b), float(c)) for a, b, c in lines]
 
 
 def phase_on_disk(root: Path, finished: bool) -> str:
@@ -253,7 +261,7 @@ def run_trial(recorder: Recorder, trial_dir: Path, kill_at_s: float | None, trai
             repaired = True
         idempotent = plan_repair(root).clean
     except RepairError as exc:
-        error = str(exc)
+        error = str(exc) if saves else None  # with nothing saved, "nothing to keep" is the answer
     recovered, lengths, load_error = load_episodes(root)
     error = error or load_error
     # A journalled episode is lost if it is missing, or its length differs from the saved one.
@@ -293,6 +301,42 @@ def summarize(trials: list[Trial]) -> dict[str, Any]:
     }
 
 
+def recorder_env(out: Path, durable: bool) -> dict[str, str]:
+    return {
+        **os.environ,
+        DURABLE_ENV: "1" if durable else "0",
+        "HF_HUB_OFFLINE": "1",
+        "WANDB_MODE": "disabled",
+        "HF_DATASETS_CACHE": str(out / "hf_cache"),
+    }
+
+
+def save_cost(cfg: PowerCutConfig) -> dict[str, Any]:
+    """Seconds per `save_episode`, durable and stock, from alternating uninterrupted recordings."""
+    out = Path(cfg.output_dir)
+    seconds: dict[str, list[float]] = {"durable": [], "stock": []}
+    recorders = {name: Recorder(cfg, recorder_env(out, name == "durable")) for name in seconds}
+    try:
+        for k in range(cfg.cost_runs):
+            for name in ("durable", "stock") if k % 2 == 0 else ("stock", "durable"):
+                if name == "stock" and cfg.recorder == "truck":
+                    recorders[name].servers = recorders["durable"].servers  # one fake truck
+                run_trial(recorders[name], out / f"cost-{name}-{k}", None, train=False)
+                seconds[name] += [
+                    s for _, _, s in journal_entries(out / f"cost-{name}-{k}" / "saves.journal")
+                ]
+    finally:
+        recorders["durable"].close()
+    median = {name: float(np.median(values)) for name, values in seconds.items()}
+    return {
+        "recorder": cfg.recorder,
+        "video": cfg.video,
+        "saves_each": len(seconds["durable"]),
+        "save_s_median": median,
+        "save_s_added": median["durable"] - median["stock"],
+    }
+
+
 def run(cfg: PowerCutConfig) -> dict[str, Any]:
     if cfg.recorder not in ("collect", "truck"):
         raise ValueError(f"--recorder={cfg.recorder}: choose collect or truck")
@@ -300,15 +344,10 @@ def run(cfg: PowerCutConfig) -> dict[str, Any]:
 
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    env = {
-        **os.environ,
-        DURABLE_ENV: "1" if cfg.durable else "0",
-        "HF_HUB_OFFLINE": "1",
-        "WANDB_MODE": "disabled",
-        "HF_DATASETS_CACHE": str(out / "hf_cache"),
-    }
-    os.environ["HF_DATASETS_CACHE"] = env["HF_DATASETS_CACHE"]
-    recorder = Recorder(cfg, env)
+    os.environ["HF_DATASETS_CACHE"] = str(out / "hf_cache")
+    if cfg.cost_runs > 0:
+        return save_cost(cfg)
+    recorder = Recorder(cfg, recorder_env(out, cfg.durable))
     rng = np.random.default_rng(cfg.seed)
     try:
         # One uninterrupted run measures when recording starts and ends.
@@ -345,6 +384,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"power-cut-test: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=2))
+    if cfg.cost_runs > 0:
+        return 0
     return 0 if summary["episodes_lost"] == 0 and summary["not_idempotent"] == 0 else 1
 
 

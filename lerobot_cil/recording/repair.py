@@ -115,8 +115,10 @@ def plan_repair(root: str | Path) -> RepairPlan:
         raise RepairError(
             f"{root / INFO_PATH} is missing or unreadable ({_short(exc)}): not a LeRobot dataset"
         ) from exc
+    meta_files = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
     try:
-        _read_parquet(root / TASKS_PATH)
+        if meta_files:  # tasks.parquet is written with the first saved episode
+            _read_parquet(root / TASKS_PATH)
     except Exception as exc:
         raise RepairError(
             f"{root / TASKS_PATH} is unreadable ({_short(exc)}): the task names are lost"
@@ -127,7 +129,6 @@ def plan_repair(root: str | Path) -> RepairPlan:
     problems: list[str] = []
 
     # The metadata rows, file by file in reading order, up to the first unreadable file.
-    meta_files = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
     rows: list[tuple[Path, dict]] = []
     meta_tables: dict[Path, Any] = {}
     for i, path in enumerate(meta_files):

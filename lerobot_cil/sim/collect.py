@@ -311,7 +311,14 @@ def collect(settings: CollectSettings, root: str | Path, episodes: int, workers:
     failed = [k for k, process in enumerate(processes) if process.exitcode != 0]
     if failed:
         raise RuntimeError(f"collection worker(s) {failed} failed; their shards are kept in {shards}")
-    aggregate_datasets([settings.repo_id] * workers, settings.repo_id, roots=roots, aggr_root=root)
+    # Merged beside `root` and renamed into place: a kill during the merge leaves no half dataset
+    # at `root`, and the shards (each durable, `repair-dataset` takes them) are still there.
+    merging = root.with_name(root.name + ".merging")
+    shutil.rmtree(merging, ignore_errors=True)
+    aggregate_datasets([settings.repo_id] * workers, settings.repo_id, roots=roots, aggr_root=merging)
+    if root.exists():
+        root.rmdir()  # empty: checked above
+    merging.replace(root)
     parts = [json.loads(r.with_name(r.name + ".totals.json").read_text()) for r in roots]
     shutil.rmtree(shards)
     totals = {key: sum(part[key] for part in parts) for key in parts[0]}
