@@ -263,7 +263,7 @@ def run_trial(recorder: Recorder, trial_dir: Path, kill_at_s: float | None, trai
     except RepairError as exc:
         error = str(exc) if saves else None  # with nothing saved, "nothing to keep" is the answer
     recovered, lengths, load_error = load_episodes(root)
-    error = error or load_error
+    error = error or (load_error if saves else None)  # with nothing saved there is nothing to load
     # A journalled episode is lost if it is missing, or its length differs from the saved one.
     expected = np.diff([0, *(frames for _, frames in saves)]).tolist()
     lost = sum(1 for e, n in enumerate(expected) if e >= len(lengths) or lengths[e] != n)
@@ -345,6 +345,7 @@ def run(cfg: PowerCutConfig) -> dict[str, Any]:
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     os.environ["HF_DATASETS_CACHE"] = str(out / "hf_cache")
+    os.environ["HF_HUB_OFFLINE"] = "1"  # an empty dataset must not send LeRobotDataset to the hub
     if cfg.cost_runs > 0:
         return save_cost(cfg)
     recorder = Recorder(cfg, recorder_env(out, cfg.durable))

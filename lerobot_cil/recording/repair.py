@@ -62,8 +62,10 @@ class RepairPlan:
         parts = [f"{self.kept} of {self.claimed} episodes complete"]
         if self.first_problem:
             parts.append(f"first problem: {self.first_problem}")
-        if self.quarantine:
-            parts.append(f"{len(self.quarantine)} leftover or unreadable file(s)")
+        if self.leftovers:
+            parts.append(f"{len(self.leftovers)} leftover(s) of an interrupted save")
+        if self.past_prefix:
+            parts.append(f"{len(self.past_prefix)} file(s) of dropped episodes or unreadable")
         if self.truncate:
             parts.append(f"{len(self.truncate)} file(s) with rows past the last complete episode")
         return "; ".join(parts)

@@ -43,6 +43,7 @@ from lerobot_cil.contract import (
 from lerobot_cil.dataset import contract_features, create_dataset
 from lerobot_cil.noise import TriangularNoiseConfig, TriangularSteeringNoise
 from lerobot_cil.processes import die_with_parent, sigterm_unwinds, unwind_on_sigterm
+from lerobot_cil.recording.durable import write_json_atomic
 from lerobot_cil.sim.agents import ExpertAgent
 from lerobot_cil.sim.tasks import junction_route, random_route, task_traffic
 from lerobot_cil.sim.town import TOWNS, make_town
@@ -332,7 +333,7 @@ def write_stats(root: Path, totals: dict[str, int], settings: CollectSettings) -
         k: getattr(settings, k) for k in ("town", "routes", "seed", "noise_fraction", "max_steps", "fps")
     }
     stats = {**dataset_stats(totals), "collected_with": made_with}
-    (root / "meta" / STATS_FILE).write_text(json.dumps(stats, indent=2))
+    write_json_atomic(stats, root / "meta" / STATS_FILE)  # a kill mid-write leaves the old file or none
 
 
 def read_stats(root: str | Path) -> dict | None:
