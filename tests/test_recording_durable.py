@@ -218,3 +218,46 @@ def test_kill_harness_small_version_loses_nothing(tmp_path):
     assert summary["kills"] == 3
     assert summary["episodes_lost"] == 0 and summary["not_idempotent"] == 0, summary
     assert summary["trained"] in ("1 of 1", "0 of 0")
+
+
+# Runs `lerobot-cil` with every durable file commit counted, SIGKILLing itself just before or just
+# after commit number KILL_AT: a kill at each step of a save, not only where chance puts it.
+KILL_AT_COMMIT = """
+import os, signal, sys
+import lerobot_cil.recording.durable as durable
+real, count = durable.commit_file, [0]
+def commit(partial, final):
+    count[0] += 1
+    kill = count[0] == int(os.environ["KILL_AT"])
+    if kill and os.environ["KILL_WHEN"] == "before":
+        os.kill(os.getpid(), signal.SIGKILL)
+    real(partial, final)
+    if kill and os.environ["KILL_WHEN"] == "after":
+        os.kill(os.getpid(), signal.SIGKILL)
+durable.commit_file = commit
+from lerobot_cil.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+# Commits of a collect: info.json at creation (1); episode 0: tasks, data, info.json (the video
+# settings), metadata, info.json, stats (2-7); episode 1: data, metadata, info.json, stats (8-11).
+SECOND_SAVE = {8: "data", 9: "metadata", 10: "info.json", 11: "stats"}
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+@pytest.mark.parametrize("commit", sorted(SECOND_SAVE))
+def test_a_kill_at_each_step_of_a_save_leaves_a_loadable_dataset(tmp_path, commit, when):
+    root = tmp_path / "dataset"
+    command = collect_command(root, 3, frames=10)
+    command = [sys.executable, "-c", KILL_AT_COMMIT, *command[3:], "--cameras=center"]
+    env = {**ENV, "KILL_AT": str(commit), "KILL_WHEN": when}
+    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == -9, result.stderr[-3000:]  # it died where it was told to
+    visible = 2 if commit > 10 or (commit == 10 and when == "after") else 1  # info.json commits it
+    episodes, lengths, error = load_episodes(root)
+    assert error is None and episodes == visible and lengths == [10] * visible, (SECOND_SAVE[commit], error)
+    plan = plan_repair(root)
+    if not plan.clean:
+        apply_repair(plan)
+    episodes, lengths, error = load_episodes(root)
+    assert error is None and episodes >= visible and lengths == [10] * episodes
+    assert plan_repair(root).clean

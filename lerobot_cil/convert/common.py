@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_cil.contract import FOLLOW, LEFT, RIGHT, STRAIGHT
+from lerobot_cil.recording.durable import write_json_atomic
 
 # CARLA's planner codes (0.8 data collector, CoRL2017): 2 follow lane, 3 left, 4 right, 5 straight.
 # 0 ("REACH_GOAL") appears in the files too, rarely, at the end of a route: we map it to follow.
@@ -60,6 +61,9 @@ class ResumableWriter:
     ):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+        from lerobot_cil.recording.durable import install
+
+        install()  # a conversion killed half way keeps what it saved, and resumes after repair-dataset
         self.root = Path(root)
         self.progress_path = self.root / "meta" / PROGRESS_FILE
         self.unsaved_rows: dict[str, int] = {}  # source -> rows read into the unsaved episode
@@ -144,7 +148,7 @@ class ResumableWriter:
 
     def _write_progress(self) -> None:
         self.progress_path.parent.mkdir(parents=True, exist_ok=True)
-        self.progress_path.write_text(json.dumps(self.progress, indent=1))
+        write_json_atomic(self.progress, self.progress_path)  # never half a progress file
 
 
 @contextmanager
