@@ -294,7 +294,9 @@ def summarize(trials: list[Trial]) -> dict[str, Any]:
         "episodes_saved": sum(t.saved for t in trials),
         "episodes_recovered": sum(min(t.recovered, t.saved) for t in trials),
         "episodes_lost": sum(t.lost for t in trials),
-        "loaded_as_is": sum(t.loads_as_is for t in trials),
+        "kills_after_a_save": sum(t.saved > 0 for t in trials),
+        # of those: the dataset as the kill left it loads, with every saved episode
+        "loaded_as_is": sum(t.loads_as_is and t.episodes_as_is >= t.saved for t in trials if t.saved),
         "repaired": sum(t.repaired for t in trials),
         "not_idempotent": sum(not t.idempotent for t in trials),
         "trained": f"{sum(bool(t.trained) for t in trials)} of {sum(t.trained is not None for t in trials)}",
@@ -347,7 +349,9 @@ def run(cfg: PowerCutConfig) -> dict[str, Any]:
     os.environ["HF_DATASETS_CACHE"] = str(out / "hf_cache")
     os.environ["HF_HUB_OFFLINE"] = "1"  # an empty dataset must not send LeRobotDataset to the hub
     if cfg.cost_runs > 0:
-        return save_cost(cfg)
+        cost = save_cost(cfg)
+        (out / "summary.json").write_text(json.dumps(cost, indent=2))
+        return cost
     recorder = Recorder(cfg, recorder_env(out, cfg.durable))
     rng = np.random.default_rng(cfg.seed)
     try:

@@ -34,9 +34,9 @@ from lerobot_cil.contract import (
     THROTTLE_COLUMN,
 )
 from lerobot_cil.noise import TriangularSteeringNoise
+from lerobot_cil.recording.durable import install as durable_recording
 from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
-from lerobot_cil.recording.durable import install as durable_recording
 from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
 from lerobot_cil.truck.pause_sentinel import PauseSentinel, pause_sentinel
 from lerobot_cil.truck.pwm import (
