@@ -30,6 +30,17 @@ source and checked against its SITL (tests/test_truck_sitl.py):
   EXTRA1 stream (MAV3_EXTRA1 at boot, REQUEST_DATA_STREAM after; SET_MESSAGE_INTERVAL refused).
 - Heading: a bicycle model (0.5 m wheelbase, ±0.5 rad at full steering output) turns the yaw
   that ATTITUDE and VFR_HUD.heading report.
+- Position (`gps=True`): the speed along the yaw moves the truck from `home`; GLOBAL_POSITION_INT
+  reports it (lat/lon, hdg), GPS_RAW_INT the fix (`gps_fix_type`, HDOP as eph, `gps_h_acc_m` as
+  h_acc). `gps_lost` (the receiver lost its satellites): fix type 1, no position in GPS_RAW_INT,
+  while GLOBAL_POSITION_INT goes on from the estimate, as ArduPilot's EKF dead-reckons.
+- The mission protocol (MissionItemProtocol.cpp): MISSION_REQUEST_LIST -> MISSION_COUNT (home
+  is item 0), MISSION_REQUEST_INT -> MISSION_ITEM_INT, an unknown seq -> MISSION_COUNT and
+  MISSION_ACK INVALID_SEQUENCE; an upload (MISSION_COUNT, then MISSION_REQUEST_INT per item to the
+  uploader, MISSION_ACK at the end) replaces the mission, and while one runs every download
+  request of another system is answered MISSION_ACK DENIED; an upload with no item for 8 s is
+  cancelled. MISSION_CURRENT reports the current item and the count without home (mission_id 0,
+  as this firmware sends it). `drop_mission_replies` loses the next N replies (a lossy link).
 - Parameters by name (PARAM_REQUEST_READ / PARAM_SET / PARAM_VALUE; an unknown name gets no
   answer). `firmware=(4, 6, 0)` or older uses the pre-4.7 names SYSID_THISMAV / SYSID_MYGCS.
 - Arming from the sticks (RC_Channels::rudder_arm_disarm_check, ARMING_RUDDER, 2 on Rover):
@@ -109,6 +120,10 @@ ARMING_CHECK_ALL, ARMING_CHECK_RC = 1 << 0, 1 << 6  # ARMING_CHECK bits (AP_Armi
 AUTOPILOT_MODES = {5, 6, 8, 9, 10, 11, 12, 15}
 SWITCH_DEBOUNCE_S = 0.2
 RADIO_TIMEOUT_S = 0.5  # Rover/radio.cpp: no valid RC input for this long is a radio failsafe
+MAV_CMD_NAV_WAYPOINT = 16
+MAV_MISSION_TYPE_MISSION = 0
+MAV_MISSION_ACCEPTED, MAV_MISSION_INVALID_SEQUENCE, MAV_MISSION_DENIED = 0, 13, 14
+MISSION_UPLOAD_TIMEOUT_S = 8.0  # MissionItemProtocol's upload_timeout_ms
 WHEELBASE_M = 0.5  # the heading model's truck (a Traxxas Maxx is ~0.35 m; close enough)
 MAX_STEER_RAD = 0.5
 MAVLINK_ID_WHEEL_DISTANCE = 9000  # ArduPilot streams it in EXTRA1 and refuses to set its interval
@@ -186,6 +201,7 @@ class FakeRover:
         mode: str | None = None,
         firmware: tuple[int, int, int] = (4, 7, 0),
         gps: bool = True,
+        home: tuple[float, float] = (-35.3632621, 149.1652374),  # SITL's default (CMAC)
         max_speed: float = 8.0,
         speed_tau_s: float = 0.5,
         tick_hz: float = 100.0,
@@ -218,6 +234,17 @@ class FakeRover:
         # read_mode_switch). `mode` instead starts it later: in that mode, the switch read.
         self.mode = ROVER_MODES[mode] if mode is not None else int(self.params["INITIAL_MODE"])
         self.gps = gps
+        self.home = home
+        self.north = self.east = 0.0  # metres from home
+        self.gps_lost = False
+        self.gps_fix_type = 3  # GPS_FIX_TYPE_3D_FIX
+        self.gps_hdop = 0.8
+        self.gps_h_acc_m: float | None = 0.5
+        # (seq, frame, command, param1..4, x, y, z) as MISSION_ITEM_INT carries them; 0 is home
+        self.mission: list[tuple] = [self._home_item()]
+        self.mission_uploads = 0
+        self.drop_mission_replies = 0
+        self._upload: dict[str, Any] | None = None  # the upload being received
         self.max_speed = max_speed
         self.speed_tau_s = speed_tau_s
         self.tick = 1.0 / tick_hz
@@ -260,6 +287,7 @@ class FakeRover:
             "SERVO_OUTPUT_RAW": 1.0,
             "VFR_HUD": 1.0,
             "ATTITUDE": 1.0,
+            "MISSION_CURRENT": 1.0,
             # in the EXTRA1 stream, whose rate is read at boot (a changed parameter waits for
             # a reboot) or set by REQUEST_DATA_STREAM
             "WHEEL_DISTANCE": 1.0 / max(0.1, float(self.params["MAV3_EXTRA1"])),
@@ -342,6 +370,22 @@ class FakeRover:
         """Arm or disarm as a ground station or a failsafe would."""
         with self._lock:
             self._set_armed(armed)
+
+    def set_position(self, lat: float, lon: float, yaw_deg: float | None = None) -> None:
+        """Put the truck there (a test's shortcut for driving it there)."""
+        from lerobot_cil.truck.mission import LocalFrame
+
+        with self._lock:
+            self.north, self.east = LocalFrame(*self.home).to_ne(lat, lon)
+            if yaw_deg is not None:
+                self.yaw = (math.radians(yaw_deg) + math.pi) % (2 * math.pi) - math.pi
+
+    def position(self) -> tuple[float, float]:
+        """(lat, lon) now."""
+        from lerobot_cil.truck.mission import LocalFrame
+
+        with self._lock:
+            return LocalFrame(*self.home).to_latlon(self.north, self.east)
 
     def set_param(self, name: str, value: float) -> None:
         with self._lock:
@@ -494,6 +538,8 @@ class FakeRover:
                 )
             if not self.failsafe_radio:
                 self._read_mode_switch(now)
+            if self._upload is not None and now - self._upload["at"] > MISSION_UPLOAD_TIMEOUT_S:
+                self._upload = None  # MissionItemProtocol::update: the uploader went quiet
             if self.params["FS_GCS_ENABLE"] and self._gcs_seen_at is not None:
                 lost = now - self._gcs_seen_at >= float(self.params["FS_GCS_TIMEOUT"])
                 self._failsafe_trigger(FAILSAFE_GCS, "GCS", lost, now)
@@ -502,6 +548,8 @@ class FakeRover:
         target = (self.servo_outputs(now)[2] - 1500) / 500.0 * self.max_speed
         self.speed += min(1.0, dt / self.speed_tau_s) * (target - self.speed)
         self.distance += abs(self.speed) * dt
+        self.north += self.speed * math.cos(self.yaw) * dt
+        self.east += self.speed * math.sin(self.yaw) * dt
         # Heading: a bicycle model, full steering output turning at MAX_STEER_RAD.
         steer = (self.servo_outputs(now)[0] - 1500) / 500.0 * MAX_STEER_RAD
         self.yaw = (self.yaw + self.speed * math.tan(steer) / WHEELBASE_M * dt + math.pi) % (
@@ -628,10 +676,79 @@ class FakeRover:
             elif kind == "PARAM_REQUEST_LIST":
                 for name in self.params:
                     self._send_param(conn, name)
+            elif kind.startswith("MISSION_") and getattr(msg, "mission_type", 0) == MAV_MISSION_TYPE_MISSION:
+                self._mission_message(conn, msg, kind, src, now)
             elif kind == "REQUEST_DATA_STREAM" and msg.req_stream_id == MAV_DATA_STREAM_EXTRA1:
                 rate = msg.req_message_rate if msg.start_stop == 1 else 0
                 self.params["MAV3_EXTRA1"] = float(rate)  # in RAM: Rover does not persist it
                 self._intervals["WHEEL_DISTANCE"] = 1.0 / rate if rate > 0 else math.inf
+
+    # ---------------------------------------------------------------- the mission protocol
+    def _home_item(self) -> tuple:
+        lat, lon = self.home
+        return (0, 0, MAV_CMD_NAV_WAYPOINT, 0.0, 0.0, 0.0, 0.0, round(lat * 1e7), round(lon * 1e7), 0.0)
+
+    def _mission_reply(self, send: Callable[[], None]) -> None:
+        if self.drop_mission_replies > 0:
+            self.drop_mission_replies -= 1
+            return
+        send()
+
+    def _mission_message(self, conn: Any, msg: Any, kind: str, src: int, now: float) -> None:
+        mav, comp, up = conn.mav, msg.get_srcComponent(), self._upload
+        count = len(self.mission)
+        if kind in ("MISSION_REQUEST_LIST", "MISSION_REQUEST_INT") and up is not None:
+            mav.mission_ack_send(src, comp, MAV_MISSION_DENIED, MAV_MISSION_TYPE_MISSION)
+        elif kind == "MISSION_REQUEST_LIST":
+            self._mission_reply(lambda: mav.mission_count_send(src, comp, count, MAV_MISSION_TYPE_MISSION))
+        elif kind == "MISSION_REQUEST_INT" and msg.seq >= count:
+            mav.mission_count_send(src, comp, count, MAV_MISSION_TYPE_MISSION)
+            mav.mission_ack_send(src, comp, MAV_MISSION_INVALID_SEQUENCE, MAV_MISSION_TYPE_MISSION)
+        elif kind == "MISSION_REQUEST_INT":
+            item = self._home_item() if msg.seq == 0 else self.mission[msg.seq]
+            seq, frame, command, *rest = item
+            self._mission_reply(
+                lambda: mav.mission_item_int_send(
+                    src, comp, seq, frame, command, int(seq == 0), 1, *rest, MAV_MISSION_TYPE_MISSION
+                )
+            )
+        elif kind == "MISSION_COUNT":
+            if up is not None and (up["src"], up["comp"]) != (src, comp):
+                mav.mission_ack_send(src, comp, MAV_MISSION_DENIED, MAV_MISSION_TYPE_MISSION)
+            elif msg.count == 0:
+                self.mission = [self._home_item()]
+                self.mission_uploads += 1
+                mav.mission_ack_send(src, comp, MAV_MISSION_ACCEPTED, MAV_MISSION_TYPE_MISSION)
+            else:
+                self._upload = {"src": src, "comp": comp, "count": int(msg.count), "items": [], "at": now}
+                mav.mission_request_int_send(src, comp, 0, MAV_MISSION_TYPE_MISSION)
+        elif kind == "MISSION_ITEM_INT" and up is not None and (up["src"], up["comp"]) == (src, comp):
+            if msg.seq == len(up["items"]):
+                up["items"].append(
+                    (
+                        msg.seq,
+                        msg.frame,
+                        msg.command,
+                        msg.param1,
+                        msg.param2,
+                        msg.param3,
+                        msg.param4,
+                        msg.x,
+                        msg.y,
+                        msg.z,
+                    )
+                )
+                up["at"] = now
+            if len(up["items"]) == up["count"]:
+                self.mission, self._upload = up["items"], None
+                self.mission_uploads += 1
+                mav.mission_ack_send(src, comp, MAV_MISSION_ACCEPTED, MAV_MISSION_TYPE_MISSION)
+            else:
+                mav.mission_request_int_send(src, comp, len(up["items"]), MAV_MISSION_TYPE_MISSION)
+        elif kind == "MISSION_CLEAR_ALL" and up is None:
+            self.mission = [self._home_item()]
+            self.mission_uploads += 1
+            mav.mission_ack_send(src, comp, MAV_MISSION_ACCEPTED, MAV_MISSION_TYPE_MISSION)
 
     def _handle_override(self, msg: Any, src: int, now: float) -> None:
         values = [int(getattr(msg, f"chan{i}_raw")) for i in range(1, RC_CHANNELS_FIELDS + 1)]
@@ -762,9 +879,32 @@ class FakeRover:
         elif name == "ATTITUDE":
             mav.attitude_send(t_ms, 0.0, 0.0, self.yaw, 0.0, 0.0, 0.0)
         elif name == "GPS_RAW_INT":
-            mav.gps_raw_int_send((t_ms * 1000), 3 if self.gps else 0, 0, 0, 0, 65535, 65535, 0, 0, 10)
+            lat, lon = self.position()
+            fix = (1 if self.gps_lost else self.gps_fix_type) if self.gps else 0
+            has_fix = fix >= 2
+            mav.gps_raw_int_send(
+                (t_ms * 1000),
+                fix,
+                round(lat * 1e7) if has_fix else 0,
+                round(lon * 1e7) if has_fix else 0,
+                0,
+                round(self.gps_hdop * 100) if has_fix else 65535,
+                65535,
+                0,
+                0,
+                10 if has_fix else 0,
+                0,
+                round(self.gps_h_acc_m * 1000) if has_fix and self.gps_h_acc_m else 0,
+            )
         elif name == "GLOBAL_POSITION_INT" and self.gps:
-            mav.global_position_int_send(t_ms, 0, 0, 0, 0, round(self.speed * 100), 0, 0, 0)
+            lat, lon = self.position()
+            vx, vy = self.speed * math.cos(self.yaw), self.speed * math.sin(self.yaw)
+            hdg = round(math.degrees(self.yaw) * 100) % 36000
+            mav.global_position_int_send(
+                t_ms, round(lat * 1e7), round(lon * 1e7), 0, 0, round(vx * 100), round(vy * 100), 0, hdg
+            )
+        elif name == "MISSION_CURRENT":
+            mav.mission_current_send(min(1, len(self.mission) - 1), len(self.mission) - 1, 0, 0)
         elif name == "WHEEL_DISTANCE" and self.params.get("WENC_TYPE"):
             count = 2 if self.params.get("WENC2_TYPE") else 1
             distance = self.distance if self.encoder_wired else 0.0

@@ -43,6 +43,7 @@ MSG_ID = {
     "ATTITUDE": 30,
     "GLOBAL_POSITION_INT": 33,
     "SERVO_OUTPUT_RAW": 36,
+    "MISSION_CURRENT": 42,
     "RC_CHANNELS": 65,
     "VFR_HUD": 74,
     "AUTOPILOT_VERSION": 148,
@@ -57,6 +58,7 @@ TELEMETRY_STREAMS = {
     "GLOBAL_POSITION_INT": 1.0,
     "SYS_STATUS": 0.2,
     "GPS_RAW_INT": None,
+    "MISSION_CURRENT": None,  # a mission changed by a ground station (--robot.command_source=mission)
 }
 # ...but never slower than this: HEARTBEAT carries the mode and the armed state, and a disarm must
 # be seen well inside the 3 s in which a steering override held right could arm the truck again.

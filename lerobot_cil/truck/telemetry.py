@@ -8,7 +8,9 @@ station using our own system id, which would mask the companion's death from Ard
 failsafe.
 """
 
+import contextlib
 import math
+import queue
 import threading
 import time
 from collections import deque
@@ -83,6 +85,16 @@ class VehicleState:
     gps_speed: float | None = None
     gps_at: float | None = None
     gps_fix_type: int | None = None
+    gps_raw_at: float | None = None  # GPS_RAW_INT
+    gps_hdop: float | None = None  # GPS_RAW_INT.eph / 100; None: unknown
+    gps_h_acc_m: float | None = None  # GPS_RAW_INT.h_acc; None: not reported
+    lat: float | None = None  # GLOBAL_POSITION_INT, degrees; None: no position
+    lon: float | None = None
+    position_hdg: float | None = None  # GLOBAL_POSITION_INT.hdg, degrees; None: unknown
+    mission_seq: int | None = None  # MISSION_CURRENT: the item the autopilot's mission is at...
+    mission_total: int | None = None  # ...the mission's items, home excluded...
+    mission_id: int = 0  # ...and its id (0: this firmware does not report one)
+    mission_current_at: float | None = None
     wheel_count: int = 0
     wheel_speed: float | None = None  # m/s from the last two WHEEL_DISTANCE messages
     wheel_at: float | None = None
@@ -139,6 +151,19 @@ class Telemetry:
         self._state = VehicleState()
         self._lock = threading.Lock()
         self._last_wheel: tuple[int, float] | None = None  # (time_usec, mean distance)
+        self._subscribers: list[tuple[frozenset[str], queue.Queue]] = []
+
+    def subscribe(self, kinds: tuple[str, ...]) -> "queue.Queue[Any]":
+        """A queue that gets every message of these types from the autopilot addressed to us
+        (or broadcast): the mission protocol's answers, for a transfer on another thread."""
+        q: queue.Queue = queue.Queue(maxsize=1000)
+        with self._lock:
+            self._subscribers.append((frozenset(kinds), q))
+        return q
+
+    def unsubscribe(self, q: "queue.Queue[Any]") -> None:
+        with self._lock:
+            self._subscribers = [(k, s) for k, s in self._subscribers if s is not q]
 
     def snapshot(self) -> VehicleState:
         with self._lock:
@@ -167,6 +192,11 @@ class Telemetry:
             handler = getattr(self, f"_on_{kind.lower()}", None)
             if handler is not None:
                 handler(s, msg, now)
+            subscribers = [q for kinds, q in self._subscribers if kind in kinds]
+        if subscribers and getattr(msg, "target_system", 0) in (0, self.system_id):
+            for q in subscribers:
+                with contextlib.suppress(queue.Full):  # a reader that stopped reading loses them
+                    q.put_nowait(msg)
 
     def _foreign(self, msg: Any, kind: str, src: int, comp: int, now: float) -> None:
         with self._lock:
@@ -233,10 +263,26 @@ class Telemetry:
     def _on_global_position_int(s: VehicleState, msg: Any, now: float) -> None:
         s.gps_speed = math.hypot(msg.vx, msg.vy) / 100.0  # cm/s
         s.gps_at = now
+        # ArduPilot sends 0/0 before its position estimate has an origin.
+        known = msg.lat != 0 or msg.lon != 0
+        s.lat = msg.lat * 1e-7 if known else None
+        s.lon = msg.lon * 1e-7 if known else None
+        s.position_hdg = None if msg.hdg == 65535 else msg.hdg / 100.0
 
     @staticmethod
     def _on_gps_raw_int(s: VehicleState, msg: Any, now: float) -> None:
         s.gps_fix_type = int(msg.fix_type)
+        s.gps_raw_at = now
+        s.gps_hdop = None if msg.eph == 65535 else msg.eph / 100.0
+        h_acc = int(getattr(msg, "h_acc", 0))  # mm, a MAVLink 2 extension; 0: not reported
+        s.gps_h_acc_m = h_acc / 1000.0 if h_acc > 0 else None
+
+    @staticmethod
+    def _on_mission_current(s: VehicleState, msg: Any, now: float) -> None:
+        s.mission_seq = int(msg.seq)
+        s.mission_total = int(getattr(msg, "total", 0))
+        s.mission_id = int(getattr(msg, "mission_id", 0))
+        s.mission_current_at = now
 
     def _on_wheel_distance(self, s: VehicleState, msg: Any, now: float) -> None:
         if s.wheel_at is not None and now > s.wheel_at:

@@ -1,0 +1,228 @@
+"""The route from the autopilot's mission: the geometry and fallbacks of `RouteFollower`, and the
+mission protocol of `MissionTransfer` against the simulated autopilot over real MAVLink/UDP."""
+
+import itertools
+import math
+from contextlib import contextmanager
+
+import pytest
+
+from lerobot_cil.contract import FOLLOW, LEFT, RIGHT, STRAIGHT
+from lerobot_cil.truck.fake_autopilot import FakeRover
+from lerobot_cil.truck.mavlink_link import MavlinkLink
+from lerobot_cil.truck.mission import (
+    NO_FIX,
+    OFF_ROUTE,
+    POOR_FIX,
+    WRONG_WAY,
+    Fix,
+    LocalFrame,
+    MissionError,
+    RouteFollower,
+    RouteSettings,
+    angle_diff,
+    bearing_deg,
+    close_transfer,
+    link_transfer,
+    mission_from_waypoints,
+    turn_command,
+)
+from lerobot_cil.truck.testing import wait_until
+
+ORIGIN = LocalFrame(-35.3632621, 149.1652374)  # SITL's default home (CMAC)
+
+
+def latlon(points_ne: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    return [ORIGIN.to_latlon(n, e) for n, e in points_ne]
+
+
+def flat(points: list[tuple[float, float]]) -> list[float]:
+    return [x for p in points for x in p]
+
+
+def fix_at(north: float, east: float, heading: float | None = None, **kw) -> Fix:
+    lat, lon = ORIGIN.to_latlon(north, east)
+    return Fix(lat, lon, heading, kw.pop("fix_type", 3), kw.pop("h_acc_m", 0.5), **kw)
+
+
+# An L-shaped route with a third leg: north 50 m, then right (east) 40 m, then left (north) 30 m,
+# then on 30 m almost straight (10° right): waypoints 1..5 (1 is where the truck starts).
+ROUTE_NE = [
+    (0.0, 0.0),
+    (50.0, 0.0),
+    (50.0, 40.0),
+    (80.0, 40.0),
+    (110.0, 40.0 + 30 * math.tan(math.radians(10))),
+]
+
+
+def drive(follower: RouteFollower, path: list[tuple[float, float]], step_m: float = 0.5) -> list[tuple]:
+    """Drive along a polyline, heading along it; (north, east, command, target, unsure, goal) per step."""
+    out = []
+    for (n0, e0), (n1, e1) in itertools.pairwise(path):
+        length = math.dist((n0, e0), (n1, e1))
+        heading = bearing_deg((n0, e0), (n1, e1))
+        for k in range(int(length / step_m)):
+            t = k * step_m / length
+            n, e = n0 + t * (n1 - n0), e0 + t * (e1 - e0)
+            r = follower.update(fix_at(n, e, heading))
+            out.append((n, e, r.command, r.target, r.unsure, r.goal))
+    n, e = path[-1]
+    r = follower.update(fix_at(n, e, heading))
+    out.append((n, e, r.command, r.target, r.unsure, r.goal))
+    return out
+
+
+def test_projection_round_trip_and_scale():
+    lat, lon = ORIGIN.to_latlon(100.0, -50.0)
+    assert ORIGIN.to_ne(lat, lon) == pytest.approx((100.0, -50.0), abs=1e-6)
+    # One degree of latitude is about 111.3 km (WGS-84 equatorial radius on a sphere).
+    assert ORIGIN.to_ne(ORIGIN.lat0 + 1.0, ORIGIN.lon0)[0] == pytest.approx(111_319.5, rel=1e-4)
+
+
+def test_bearings_angles_and_turn_thresholds():
+    assert bearing_deg((0, 0), (10, 0)) == pytest.approx(0.0)
+    assert bearing_deg((0, 0), (0, 10)) == pytest.approx(90.0)
+    assert bearing_deg((0, 0), (0, -10)) == pytest.approx(270.0)
+    assert angle_diff(350.0, 10.0) == pytest.approx(20.0)
+    assert angle_diff(10.0, 350.0) == pytest.approx(-20.0)
+    assert turn_command(90, 20, 45) == RIGHT
+    assert turn_command(-45, 20, 45) == LEFT
+    assert turn_command(-44.9, 20, 45) == FOLLOW  # a bend of the road: no decision
+    assert turn_command(20, 20, 45) == STRAIGHT
+    assert turn_command(5, 0, 45) == FOLLOW  # straight_max_deg 0: never straight
+
+
+def test_commands_before_each_turning_waypoint_advance_and_goal():
+    settings = RouteSettings(command_distance_m=10.0, command_after_m=4.0, reach_radius_m=2.0)
+    follower = RouteFollower(latlon(ROUTE_NE), settings)
+    steps = drive(follower, ROUTE_NE)
+    assert all(s[4] is None for s in steps), [s for s in steps if s[4]][:3]
+
+    def commands_near(k: int) -> set[int]:
+        """Commands given within 15 m before waypoint k (1-based) on its incoming leg."""
+        wp = ROUTE_NE[k - 1]
+        return {s[2] for s in steps if s[3] == k and math.dist(s[:2], wp) <= 9.5}
+
+    assert commands_near(2) == {RIGHT}  # north then east: a right turn
+    assert commands_near(3) == {LEFT}  # east then north
+    assert commands_near(4) == {STRAIGHT}  # 10° right: on across
+    # follow between, far from waypoints: 20 m before waypoint 2 and mid-leg 3->4
+    assert [s[2] for s in steps if s[3] == 2 and abs(s[0] - 30.0) < 0.3] == [FOLLOW]
+    # the turn's command lasts command_after_m along the next leg, then follow
+    after = [s for s in steps if s[3] == 3 and 50.0 - 1e-9 <= s[0] <= 50.0 + 1e-9]
+    assert {s[2] for s in after if s[1] < 3.5} == {RIGHT}
+    assert {s[2] for s in after if 4.5 < s[1] < 20} == {FOLLOW}
+    # the targets advance in order and the last waypoint is the goal
+    targets = [s[3] for s in steps]
+    assert targets == sorted(targets) and set(targets) == {2, 3, 4, 5}
+    assert steps[-1][5] and steps[-1][2] == FOLLOW
+    assert not any(s[5] for s in steps if math.dist(s[:2], ROUTE_NE[-1]) > 2.5)
+
+
+def test_a_passed_waypoint_counts_as_reached_and_the_driver_past_several_is_found_again():
+    follower = RouteFollower(latlon(ROUTE_NE))
+    follower.update(fix_at(0, 0, 0))
+    # 3 m to the side of waypoint 2, never within the 2 m radius: passed all the same.
+    follower.update(fix_at(49, -3, 0))
+    r = follower.update(fix_at(51, 3, 90))
+    assert r.target == 3 and r.unsure is None
+    # The driver drove on to the 3rd leg: found there, waypoints skipped.
+    r = follower.update(fix_at(65, 41, 0))
+    assert r.target == 4 and r.unsure is None and r.command == FOLLOW
+
+
+@pytest.mark.parametrize(
+    ("fix", "reason"),
+    [
+        (Fix(None, None, None, None), NO_FIX),
+        (Fix(None, None, None, 1), NO_FIX),  # GPS_FIX_TYPE_NO_FIX
+        (Fix(None, None, None, 2), NO_FIX),  # 2D is not enough
+        (fix_at(10, 0, 0, h_acc_m=4.5), POOR_FIX),
+        (fix_at(10, 0, 0, h_acc_m=None, hdop=3.0), POOR_FIX),
+        (fix_at(10, 9, 0), OFF_ROUTE),
+        (fix_at(30, 0, 180), WRONG_WAY),
+    ],
+)
+def test_an_unsure_route_gives_no_command_and_says_why(fix, reason):
+    follower = RouteFollower(latlon(ROUTE_NE))
+    assert follower.update(fix_at(0, 0, 0)).command == FOLLOW
+    r = follower.update(fix)
+    assert r.command is None and r.unsure.startswith(reason), r
+    # back on the route with a good fix: sure again
+    r = follower.update(fix_at(12, 0, 0))
+    assert r.command == FOLLOW and r.unsure is None
+
+
+def test_near_the_good_thresholds_the_route_is_sure():
+    follower = RouteFollower(latlon(ROUTE_NE), RouteSettings(off_route_m=8.0, max_gps_accuracy_m=3.0))
+    follower.update(fix_at(0, 0, 0))
+    assert follower.update(fix_at(20, 7.9, 0, h_acc_m=2.9)).unsure is None
+    assert follower.update(fix_at(20, 0, 0, h_acc_m=None, hdop=2.4)).unsure is None
+    assert follower.update(fix_at(20, 0, 95)).unsure is None  # 95° < 100° off the leg
+
+
+def test_settings_are_checked_and_an_empty_route_refused():
+    with pytest.raises(ValueError, match="straight_max_deg < turn_min_deg"):
+        RouteSettings(straight_max_deg=50, turn_min_deg=45).validate()
+    with pytest.raises(ValueError, match="off_route_m"):
+        RouteSettings(off_route_m=0).validate()
+    with pytest.raises(MissionError, match="no waypoint"):
+        RouteFollower([])
+
+
+# ---------------------------------------------------------------- the protocol, over UDP
+@pytest.fixture
+def rover():
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, heartbeat_s=0.2) as r:
+        yield r
+
+
+@contextmanager
+def gcs_link(rover: FakeRover, system_id: int):
+    link = MavlinkLink(f"udpout:127.0.0.1:{rover.port}", system_id=system_id, io_priority="normal")
+    link.open(3.0)
+    transfer = link_transfer(link, timeout_s=0.3, retries=3)
+    try:
+        yield transfer
+    finally:
+        close_transfer(link, transfer)
+        link.close()
+
+
+def test_a_mission_uploaded_by_a_ground_station_downloads_item_by_item(rover):
+    waypoints = latlon(ROUTE_NE)
+    with gcs_link(rover, 250) as gcs:
+        assert gcs.download().waypoints() == []  # only home: nothing to drive
+        gcs.upload(mission_from_waypoints(waypoints, home=rover.home))
+    assert rover.mission_uploads == 1 and len(rover.mission) == len(waypoints) + 1
+    with gcs_link(rover, 255) as companion:
+        mission = companion.download()
+    assert [i.seq for i in mission.items] == list(range(len(waypoints) + 1))
+    assert mission.items[0].lat == pytest.approx(rover.home[0], abs=1e-7)  # home, not driven to
+    assert flat(mission.waypoints()) == pytest.approx(flat(waypoints), abs=1.5e-7)  # degE7 on the wire
+    assert mission.fingerprint == mission_from_waypoints(waypoints).fingerprint  # home left out
+
+
+def test_lost_replies_are_asked_again_and_a_silent_autopilot_is_a_clear_error(rover):
+    waypoints = latlon(ROUTE_NE)
+    with gcs_link(rover, 250) as gcs:
+        gcs.upload(mission_from_waypoints(waypoints))
+    with gcs_link(rover, 255) as companion:
+        rover.drop_mission_replies = 3  # MISSION_COUNT and two items lost on the way
+        assert flat(companion.download().waypoints()) == pytest.approx(flat(waypoints), abs=1.5e-7)
+        assert rover.drop_mission_replies == 0
+        rover.drop_mission_replies = 100
+        with pytest.raises(
+            MissionError, match="no answer from the autopilot to MISSION_REQUEST_LIST in 4 tries"
+        ):
+            companion.download()
+
+
+def test_a_download_during_an_upload_is_denied_as_arduPilot_does(rover):
+    with gcs_link(rover, 250) as gcs, gcs_link(rover, 255) as companion:
+        # A ground station starts an upload and goes quiet after MISSION_COUNT.
+        gcs.send(lambda mav: mav.mission_count_send(1, 1, 3, 0))
+        assert wait_until(lambda: rover._upload is not None, 2.0)
+        with pytest.raises(MissionError, match="a ground station is uploading a mission"):
+            companion.download()
