@@ -16,6 +16,11 @@ COMMAND_COLUMN: Final = "command.pos"  # command index, see COMMAND_NAMES
 # Heading in degrees [0, 360), compass convention: clockwise from north, so a right turn increases
 # it (the autopilot's ATTITUDE yaw / VFR_HUD heading; the simulator converts to the same).
 HEADING_COLUMN: Final = "heading.pos"
+# Which source gave `command.pos` (the truck with --robot.command_source=mission): the index
+# into COMMAND_SOURCES. `fallback`: the route was unsure, the driver's switch gave it; `goal`:
+# the mission's last waypoint was reached.
+COMMAND_SOURCE_COLUMN: Final = "command_source.pos"
+COMMAND_SOURCES: Final = ("driver", "mission", "fallback", "goal")
 # 1 on frames where a person, not the policy, drove (a takeover); 0 where the policy drove.
 INTERVENTION_COLUMN: Final = "intervention"
 

@@ -2,12 +2,23 @@
 mission protocol of `MissionTransfer` against the simulated autopilot over real MAVLink/UDP."""
 
 import itertools
+import logging
 import math
 from contextlib import contextmanager
 
 import pytest
 
-from lerobot_cil.contract import FOLLOW, LEFT, RIGHT, STRAIGHT
+from lerobot_cil.contract import (
+    COMMAND_NAMES,
+    COMMAND_SOURCE_COLUMN,
+    COMMAND_SOURCES,
+    FOLLOW,
+    LEFT,
+    RIGHT,
+    STRAIGHT,
+)
+from lerobot_cil.truck import safety
+from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.fake_autopilot import FakeRover
 from lerobot_cil.truck.mavlink_link import MavlinkLink
 from lerobot_cil.truck.mission import (
@@ -27,7 +38,8 @@ from lerobot_cil.truck.mission import (
     mission_from_waypoints,
     turn_command,
 )
-from lerobot_cil.truck.testing import wait_until
+from lerobot_cil.truck.testing import drive_until, wait_until
+from lerobot_cil.truck.traxxas import ROUTE_COLUMNS, TraxxasRobot, TruckSetupError
 
 ORIGIN = LocalFrame(-35.3632621, 149.1652374)  # SITL's default home (CMAC)
 
@@ -226,3 +238,193 @@ def test_a_download_during_an_upload_is_denied_as_arduPilot_does(rover):
         assert wait_until(lambda: rover._upload is not None, 2.0)
         with pytest.raises(MissionError, match="a ground station is uploading a mission"):
             companion.download()
+
+
+# ---------------------------------------------------------------- the traxxas robot on a mission
+# Sticks centred, command switch low (left), follow switch low, engage switch up, mode switch MANUAL.
+RADIO = {1: 1500, 2: 1500, 3: 1500, 4: 1500, 5: 1000, 6: 1000, 7: 2000, 8: 1800}
+
+
+@pytest.fixture
+def truck():
+    with FakeRover(params={"RC_OVERRIDE_TIME": 60}, radio=RADIO, heartbeat_s=0.2) as r:
+        yield r
+
+
+def upload(rover: FakeRover, points_ne: list[tuple[float, float]]) -> None:
+    with gcs_link(rover, 250) as gcs:
+        gcs.upload(mission_from_waypoints(latlon(points_ne), home=rover.home))
+
+
+def mission_robot(rover: FakeRover, **overrides) -> TraxxasRobot:
+    cfg = dict(
+        mavlink_url=f"udpout:127.0.0.1:{rover.port}",
+        cameras={},
+        connect_timeout_s=3.0,
+        watchdog_s=0.3,
+        safe_neutral_s=0.1,
+        vehicle_timeout_s=1.0,
+        command_source="mission",
+        mission_check_s=0.5,
+    )
+    return TraxxasRobot(TraxxasRobotConfig(**{**cfg, **overrides}))
+
+
+def place(rover: FakeRover, north: float, east: float, yaw: float) -> None:
+    rover.set_position(*ORIGIN.to_latlon(north, east), yaw_deg=yaw)
+
+
+def observe_at(robot: TraxxasRobot, rover: FakeRover, north: float, east: float, yaw: float) -> dict:
+    """The observation once the robot has heard the truck at (north, east)."""
+    place(rover, north, east, yaw)
+
+    def there() -> bool:
+        s = robot.link.state()
+        return s.lat is not None and ORIGIN.to_ne(s.lat, s.lon) == pytest.approx((north, east), abs=0.05)
+
+    assert wait_until(there, 2.0)
+    return robot.get_observation()
+
+
+def source(obs: dict) -> str:
+    return COMMAND_SOURCES[int(obs[COMMAND_SOURCE_COLUMN])]
+
+
+def test_default_robot_has_no_route_columns_and_a_mission_robot_records_them(truck):
+    plain = TraxxasRobot(make_config(truck))
+    assert list(plain.observation_features) == [
+        "speed.vel",
+        "command.pos",
+        "steering_noise.pos",
+        "takeover.pos",
+        "heading.pos",
+    ]
+    robot = mission_robot(truck)
+    assert list(robot.observation_features)[-4:] == [COMMAND_SOURCE_COLUMN, *ROUTE_COLUMNS]
+    assert COMMAND_SOURCE_COLUMN not in mission_robot(truck, record_route=False).observation_features
+
+
+def make_config(rover: FakeRover) -> TraxxasRobotConfig:
+    return TraxxasRobotConfig(mavlink_url=f"udpout:127.0.0.1:{rover.port}", cameras={})
+
+
+def test_connect_refuses_a_mission_without_waypoints(truck):
+    robot = mission_robot(truck)
+    with pytest.raises(TruckSetupError, match="mission has no waypoint.*Mission Planner"):
+        robot.connect()
+    assert not robot.is_connected
+
+
+def test_the_mission_commands_each_waypoint_the_switch_overrides_and_the_goal_stops(truck, caplog):
+    caplog.set_level(logging.INFO, logger="lerobot_cil.truck.traxxas")
+    upload(truck, ROUTE_NE)
+    place(truck, 0.0, 0.0, 0.0)
+    robot = mission_robot(truck)
+    robot.connect()
+    try:
+        seen = []
+        for north, east, yaw in [(0, 0, 0), (20, 0, 0), (42, 0, 0), (50, 0, 45), (50, 2, 90), (50, 20, 90),
+                                 (50, 33, 90), (60, 40, 0), (73, 40, 0), (95, 40, 0)]:  # fmt: skip
+            obs = observe_at(robot, truck, north, east, yaw)
+            seen.append((COMMAND_NAMES[int(obs["command.pos"])], source(obs), int(obs["route_waypoint.pos"])))
+        assert seen == [
+            ("follow", "mission", 2),
+            ("follow", "mission", 2),
+            ("right", "mission", 2),  # 8 m before waypoint 2, where the route turns right
+            ("right", "mission", 3),  # reached, held into the turn
+            ("right", "mission", 3),
+            ("follow", "mission", 3),
+            ("left", "mission", 3),
+            ("follow", "mission", 4),
+            ("straight", "mission", 4),
+            ("follow", "mission", 5),
+        ]
+        assert obs["route_north.pos"] == pytest.approx(95.0, abs=0.05)
+        assert obs["route_east.pos"] == pytest.approx(40.0, abs=0.05)
+        # The driver flips the follow switch: the driver's command, until it is back at rest.
+        truck.set_radio(6, 2000)
+        assert wait_until(lambda: source(robot.get_observation()) == "driver", 1.0)
+        assert robot.get_observation()["command.pos"] == FOLLOW
+        truck.set_radio(6, 1000)
+        truck.set_radio(5, 2000)  # the command switch moved: right, the driver's
+        assert wait_until(lambda: robot.get_observation()["command.pos"] == RIGHT, 1.0)
+        assert source(robot.get_observation()) == "driver"
+        truck.set_radio(5, 1000)
+        assert wait_until(lambda: source(robot.get_observation()) == "mission", 1.0)
+        # The goal: the companion stops driving, and the frames say so.
+        drive_until(robot, lambda: truck.overridden() != [], {"steering.pos": 0.0, "throttle.pos": 0.1})
+        obs = observe_at(robot, truck, 110, 45.3, 10)
+        assert source(obs) == "goal" and obs["command.pos"] == FOLLOW
+        assert drive_until(
+            robot, lambda: truck.overridden() == [], {"steering.pos": 0.0, "throttle.pos": 0.1}
+        )
+        assert robot.get_observation()["takeover.pos"] == 1.0
+        assert (
+            any(safety.MISSION_GOAL in e for _, e in robot.safety_events)
+            or robot.disengaged == safety.MISSION_GOAL
+        )
+    finally:
+        robot.disconnect()
+    assert "the driver's switch overrides the mission" in caplog.text
+    assert "mission goal reached" in caplog.text
+
+
+def test_gps_loss_a_poor_fix_and_a_changed_mission_fall_back_to_the_driver(truck, caplog):
+    upload(truck, ROUTE_NE)
+    place(truck, 0.0, 0.0, 0.0)
+    robot = mission_robot(truck)
+    robot.connect()
+    try:
+        assert source(observe_at(robot, truck, 20, 0, 0)) == "mission"
+        truck.gps_lost = True
+        assert wait_until(lambda: source(robot.get_observation()) == "fallback", 2.0)
+        assert robot.get_observation()["command.pos"] == LEFT  # the command switch, low
+        assert "route unsure at waypoint 2: no GPS fix" in caplog.text
+        truck.gps_lost = False
+        assert wait_until(lambda: source(robot.get_observation()) == "mission", 2.0)
+        truck.gps_h_acc_m = 5.0
+        assert wait_until(lambda: source(robot.get_observation()) == "fallback", 2.0)
+        assert "worse than the stated accuracy (5.0 m > 3 m)" in caplog.text
+        truck.gps_h_acc_m = 0.5
+        assert wait_until(lambda: source(robot.get_observation()) == "mission", 2.0)
+        assert source(observe_at(robot, truck, 20, 12, 0)) == "fallback"  # 12 m off the leg
+        assert "off the route (12.0 m" in caplog.text
+        assert source(observe_at(robot, truck, 25, 0, 0)) == "mission"
+        # Same count, other waypoints: noticed by reading it again (mission_check_s), for good.
+        moved = [(0.0, 0.0), (50.0, 0.0), (50.0, -40.0), (80.0, -40.0), (110.0, -40.0)]
+        upload(truck, moved)
+        assert wait_until(lambda: source(robot.get_observation()) == "fallback", 3.0)
+        assert "mission changed while driving (mission" in caplog.text
+        assert source(observe_at(robot, truck, 26, 0, 0)) == "fallback"
+    finally:
+        robot.disconnect()
+
+
+def test_with_route_fallback_hold_an_unsure_route_stops_the_truck(truck):
+    upload(truck, ROUTE_NE)
+    place(truck, 0.0, 0.0, 0.0)
+    robot = mission_robot(truck, route_fallback="hold")
+    robot.connect()
+    try:
+        assert source(observe_at(robot, truck, 20, 0, 0)) == "mission"
+        assert drive_until(
+            robot, lambda: truck.overridden() != [], {"steering.pos": 0.2, "throttle.pos": 0.1}
+        )
+        truck.gps_lost = True
+
+        def holds() -> bool:
+            obs = robot.get_observation()  # the observation sees the route unsure; the tick stops
+            return source(obs) == "fallback" and (robot.disengaged or "").startswith(safety.ROUTE_UNSURE)
+
+        assert drive_until(robot, holds, {"steering.pos": 0.2, "throttle.pos": 0.1})
+        assert drive_until(
+            robot, lambda: truck.overridden() == [], {"steering.pos": 0.2, "throttle.pos": 0.1}
+        )
+        # sure again: still held until the driver re-engages (the engage switch down and up)
+        truck.gps_lost = False
+        assert wait_until(lambda: source(robot.get_observation()) == "mission", 2.0)
+        drive_until(robot, lambda: False, {"steering.pos": 0.2, "throttle.pos": 0.1}, timeout_s=0.3)
+        assert truck.overridden() == [] and robot.disengaged.startswith(safety.ROUTE_UNSURE)
+        assert robot.get_observation()["takeover.pos"] == 1.0
+    finally:
+        robot.disconnect()

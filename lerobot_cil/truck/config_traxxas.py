@@ -12,6 +12,7 @@ from lerobot.robots.config import RobotConfig
 
 from lerobot_cil.contract import CAMERA_NAMES, LEFT, RIGHT, STRAIGHT
 from lerobot_cil.noise import TriangularNoiseConfig
+from lerobot_cil.truck.mission import RouteSettings
 from lerobot_cil.truck.pwm import ChannelCalibration
 from lerobot_cil.truck.telemetry import ROVER_MODES
 
@@ -157,6 +158,23 @@ class TraxxasRobotConfig(RobotConfig):
     # known only from these columns. For rollouts that collect corrections, not for training.
     record_sticks: bool = False
 
+    # Where `command.pos` comes from: "driver", the transmitter's command switch; "mission", the
+    # route of the autopilot's mission (planned in Mission Planner / QGroundControl) from the GPS
+    # position and heading (truck/mission.py; hardware/README.md, "Driving a mission"). The
+    # driver's switches override the mission while they are away from where they were at connect.
+    command_source: Literal["driver", "mission"] = "driver"
+    route: RouteSettings = field(default_factory=RouteSettings)
+    # When the route is unsure (no GPS fix, a poor fix, off the route, the mission changed):
+    # "driver": the command switch gives the command; "hold": the truck stops (the safe state)
+    # until the route is sure again and the driver re-engages.
+    route_fallback: Literal["driver", "hold"] = "driver"
+    mission_check_s: float = 2.0  # the mission is read again this often: a changed one is noticed
+    # With command_source=mission, which source gave each frame's command and where the truck
+    # is on the route, as further state columns (`command_source.pos`, `route_waypoint.pos`,
+    # `route_north.pos`, `route_east.pos`). A policy trained on a dataset without them needs
+    # false here: the state's columns must match the policy's (the log still says each change).
+    record_route: bool = True
+
     def link_settings(self) -> dict[str, float | str]:
         """The MavlinkLink keywords (identity and rates) these settings ask for."""
         return {
@@ -201,5 +219,8 @@ class TraxxasRobotConfig(RobotConfig):
             raise ValueError(f"unknown ArduPilot Rover mode {self.mode!r}; known: {', '.join(ROVER_MODES)}")
         if self.mode is not None and self.mode.upper() == "HOLD":
             raise ValueError("mode=HOLD: the truck cannot be driven in HOLD; use MANUAL (or ACRO, STEERING)")
+        self.route.validate()
+        if not 0.5 <= self.mission_check_s <= 60.0:
+            raise ValueError(f"mission_check_s must be in [0.5, 60], got {self.mission_check_s}")
         if not 0.0 < self.takeover_threshold < 1.0:
             raise ValueError(f"takeover_threshold must be in (0, 1), got {self.takeover_threshold}")

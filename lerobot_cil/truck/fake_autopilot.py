@@ -32,12 +32,12 @@ source and checked against its SITL (tests/test_truck_sitl.py):
   that ATTITUDE and VFR_HUD.heading report.
 - Position (`gps=True`): the speed along the yaw moves the truck from `home`; GLOBAL_POSITION_INT
   reports it (lat/lon, hdg), GPS_RAW_INT the fix (`gps_fix_type`, HDOP as eph, `gps_h_acc_m` as
-  h_acc). `gps_lost` (the receiver lost its satellites): fix type 1, no position in GPS_RAW_INT,
-  while GLOBAL_POSITION_INT goes on from the estimate, as ArduPilot's EKF dead-reckons.
+  h_acc). `gps_lost` (SITL's SIM_GPS1_ENABLE 0): fix type 1 with the last HDOP and h_acc still
+  reported, while GLOBAL_POSITION_INT goes on from the estimate (both as measured on SITL).
 - The mission protocol (MissionItemProtocol.cpp): MISSION_REQUEST_LIST -> MISSION_COUNT (home
   is item 0), MISSION_REQUEST_INT -> MISSION_ITEM_INT, an unknown seq -> MISSION_COUNT and
   MISSION_ACK INVALID_SEQUENCE; an upload (MISSION_COUNT, then MISSION_REQUEST_INT per item to the
-  uploader, MISSION_ACK at the end) replaces the mission, and while one runs every download
+  uploader as MISSION_REQUEST, which 4.7 still sends; MISSION_ACK at the end) replaces the mission, and while one runs every download
   request of another system is answered MISSION_ACK DENIED; an upload with no item for 8 s is
   cancelled. MISSION_CURRENT reports the current item and the count without home (mission_id 0,
   as this firmware sends it). `drop_mission_replies` loses the next N replies (a lossy link).
@@ -721,7 +721,8 @@ class FakeRover:
                 mav.mission_ack_send(src, comp, MAV_MISSION_ACCEPTED, MAV_MISSION_TYPE_MISSION)
             else:
                 self._upload = {"src": src, "comp": comp, "count": int(msg.count), "items": [], "at": now}
-                mav.mission_request_int_send(src, comp, 0, MAV_MISSION_TYPE_MISSION)
+                # ArduPilot 4.7 asks for upload items with MISSION_REQUEST, not _INT (measured on SITL)
+                mav.mission_request_send(src, comp, 0, MAV_MISSION_TYPE_MISSION)
         elif kind == "MISSION_ITEM_INT" and up is not None and (up["src"], up["comp"]) == (src, comp):
             if msg.seq == len(up["items"]):
                 up["items"].append(
@@ -744,7 +745,7 @@ class FakeRover:
                 self.mission_uploads += 1
                 mav.mission_ack_send(src, comp, MAV_MISSION_ACCEPTED, MAV_MISSION_TYPE_MISSION)
             else:
-                mav.mission_request_int_send(src, comp, len(up["items"]), MAV_MISSION_TYPE_MISSION)
+                mav.mission_request_send(src, comp, len(up["items"]), MAV_MISSION_TYPE_MISSION)
         elif kind == "MISSION_CLEAR_ALL" and up is None:
             self.mission = [self._home_item()]
             self.mission_uploads += 1
@@ -888,13 +889,13 @@ class FakeRover:
                 round(lat * 1e7) if has_fix else 0,
                 round(lon * 1e7) if has_fix else 0,
                 0,
-                round(self.gps_hdop * 100) if has_fix else 65535,
+                round(self.gps_hdop * 100) if self.gps else 65535,
                 65535,
                 0,
                 0,
                 10 if has_fix else 0,
                 0,
-                round(self.gps_h_acc_m * 1000) if has_fix and self.gps_h_acc_m else 0,
+                round(self.gps_h_acc_m * 1000) if self.gps and self.gps_h_acc_m else 0,
             )
         elif name == "GLOBAL_POSITION_INT" and self.gps:
             lat, lon = self.position()

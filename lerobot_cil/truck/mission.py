@@ -64,6 +64,10 @@ class MissionError(RuntimeError):
     """The mission could not be read, or cannot be driven as a route."""
 
 
+class MissionBusy(MissionError):
+    """The autopilot refuses to be read: a ground station is uploading a mission."""
+
+
 @dataclass(frozen=True)
 class MissionItem:
     """One MISSION_ITEM_INT as ArduPilot stores it; lat/lon in degrees for global frames."""
@@ -163,7 +167,8 @@ class MissionTransfer:
                 if got is not None:
                     return got
                 if msg.get_type() == "MISSION_ACK" and msg.type != MAV_MISSION_ACCEPTED:
-                    raise MissionError(
+                    error = MissionBusy if msg.type == MAV_MISSION_DENIED else MissionError
+                    raise error(
                         f"the autopilot refused {what} (MISSION_ACK {msg.type}"
                         + (
                             ": a ground station is uploading a mission"
@@ -307,7 +312,7 @@ class RouteSettings:
 
     command_distance_m: float = 10.0  # the command starts this far before a waypoint...
     command_after_m: float = 4.0  # ...and lasts until this far along the next leg
-    reach_radius_m: float = 2.0  # a waypoint this close is reached (ArduPilot Rover's WP_RADIUS default)
+    reach_radius_m: float = 2.0  # a waypoint this close is reached (as Rover's WP_RADIUS in AUTO)
     turn_min_deg: float = 45.0  # |turn| at a waypoint at least this: left / right
     straight_max_deg: float = 20.0  # |turn| at most this: straight (0: never say straight)
     off_route_m: float = 8.0  # farther than this from the current leg: unsure
@@ -374,9 +379,11 @@ class RouteFollower:
         self._held: tuple[int, int] | None = None  # (command, waypoint index) held after a turn
 
     def leg(self, k: int) -> tuple[tuple[float, float], tuple[float, float]]:
-        """The leg that ends at waypoint k."""
-        assert self.start is not None
-        return (self.start if k == 0 else self.points[k - 1]), self.points[k]
+        """The leg that ends at waypoint k (the first starts where the route began)."""
+        if k > 0:
+            return self.points[k - 1], self.points[k]
+        assert self.start is not None, "the route has not started: no fix yet"
+        return self.start, self.points[0]
 
     def turn_at(self, k: int) -> float | None:
         """Degrees the route turns at waypoint k (positive: right); None at the goal, and where
@@ -429,12 +436,7 @@ class RouteFollower:
         p = self.frame.to_ne(fix.lat, fix.lon)
         place = {"north": p[0], "east": p[1]}
         if self.start is None:
-            self.start = p  # like Rover's AUTO: the first leg starts where the truck is
-            logger.info(
-                "route of %d waypoints starts %.1f m from waypoint 1",
-                len(self.points),
-                math.dist(p, self.points[0]),
-            )
+            self._join(p, fix.heading_deg)
         if self.goal:
             return RouteCommand(FOLLOW, None, len(self.points), True, **place)
         s = self.settings
@@ -473,6 +475,25 @@ class RouteFollower:
                 **place,
             )
         return RouteCommand(FOLLOW, None, self.target + 1, **place)
+
+    def _join(self, p: tuple[float, float], heading: float | None) -> None:
+        """Where the route begins: on the first leg between waypoints that the truck stands on,
+        facing along it (a truck put down past waypoint 1); else, like Rover's AUTO, a first leg
+        from where the truck is to waypoint 1."""
+        self.start = p
+        for k in range(1, len(self.points)):
+            a, b = self.leg(k)
+            _, _, off = self._along(a, b, p)
+            facing = heading is None or abs(angle_diff(bearing_deg(a, b), heading)) <= 45.0
+            if off <= self.settings.reach_radius_m and facing and math.dist(a, b) > 1e-6:
+                self.target = k
+                logger.info("route of %d waypoints joined on the leg to waypoint %d", len(self.points), k + 1)
+                return
+        logger.info(
+            "route of %d waypoints starts %.1f m from waypoint 1",
+            len(self.points),
+            math.dist(p, self.points[0]),
+        )
 
     def _advance(self, p: tuple[float, float]) -> None:
         """Reached waypoints advance the target: within reach_radius_m, or passed (beyond the

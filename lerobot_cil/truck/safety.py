@@ -39,6 +39,8 @@ NOT_DRIVING_MODE = "autopilot not in the driving mode"
 DISARMED = "autopilot disarmed"
 HAND_DRIVEN = "the driver drives"  # armed and driven off by hand before the companion drove
 ENGAGE_SWITCH_OFF = "engage switch off"
+ROUTE_UNSURE = "mission route unsure"  # --robot.route_fallback=hold
+MISSION_GOAL = "mission goal reached"
 DISCONNECT = "disconnect"
 
 # Seconds the release is repeated, then nothing is sent. ArduPilot counts every override message,

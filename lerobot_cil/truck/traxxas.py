@@ -5,7 +5,9 @@ Observation: the cameras, `speed.vel` (wheel encoder or groundspeed, `speed_sour
 (steering noise this frame's action gets) and `takeover.pos` (1 while the companion is not
 driving because of the driver or the radio: takeover, engage switch down, transmitter lost,
 mode switch at HOLD; 0 while disarmed: nobody drives) and `heading.pos` (compass degrees from the
-autopilot's attitude). Action: `steering.pos`, `throttle.pos` in [-1, 1], turned into pulses
+autopilot's attitude). With `command_source=mission` the command comes from the autopilot's
+mission (truck/mission.py) unless the driver's switches override it, and `command_source.pos`
+says which source gave it (contract.COMMAND_SOURCES), with the truck's place on the route. Action: `steering.pos`, `throttle.pos` in [-1, 1], turned into pulses
 that the link's I/O thread re-sends at `control_rate_hz`; on every tick `SafetySupervisor`
 decides whether they may be sent (see safety.py for the stops and what ends each). Nothing is
 overridden while the autopilot is disarmed: the steering input is ArduPilot's arming channel.
@@ -13,6 +15,7 @@ overridden while the autopilot is disarmed: the steering input is ArduPilot's ar
 
 import logging
 import math
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -27,6 +30,9 @@ from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnected
 
 from lerobot_cil.contract import (
     COMMAND_COLUMN,
+    COMMAND_NAMES,
+    COMMAND_SOURCE_COLUMN,
+    COMMAND_SOURCES,
     FOLLOW,
     HEADING_COLUMN,
     SPEED_COLUMN,
@@ -37,6 +43,18 @@ from lerobot_cil.noise import TriangularSteeringNoise
 from lerobot_cil.truck import safety
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
+from lerobot_cil.truck.mission import (
+    MISSION_CHANGED,
+    Fix,
+    Mission,
+    MissionBusy,
+    MissionError,
+    MissionTransfer,
+    RouteCommand,
+    RouteFollower,
+    close_transfer,
+    link_transfer,
+)
 from lerobot_cil.truck.pause_sentinel import PauseSentinel, pause_sentinel
 from lerobot_cil.truck.pwm import (
     RUDDER_GESTURE,
@@ -54,6 +72,11 @@ logger = logging.getLogger(__name__)
 NOISE_COLUMN = "steering_noise.pos"
 TAKEOVER_COLUMN = "takeover.pos"
 STICK_COLUMNS = ("stick_steering.pos", "stick_throttle.pos")  # the driver's sticks (record_sticks)
+# The waypoint driven to (1-based; 0 before the route starts) and the truck's place in metres
+# north/east of waypoint 1 (the last known one while there is no fix): command_source=mission.
+ROUTE_COLUMNS = ("route_waypoint.pos", "route_north.pos", "route_east.pos")
+GPS_RAW_MAX_AGE_S = 1.5  # GPS_RAW_INT comes at 2 Hz: older, the fix is unknown
+MISSION_POLL_S = 0.1  # how often the mission watcher looks at MISSION_CURRENT
 TELEMETRY_MAX_AGE_S = 1.0  # older speed readings are not used
 ENGAGE_SWITCH_UP_US = 1700  # a 2-position switch reads ~1000/2000 µs; anything in between is not "up"
 MOVING_THROTTLE = 0.1  # |throttle input| beyond this (past any ESC deadband) moves the truck...
@@ -293,6 +316,22 @@ class TraxxasRobot(Robot):
         self._warned: set[str] = set()
         self._moving_since: float | None = None
         self._encoder_still = False  # `auto` found the encoder not counting while the GPS moves
+        # command_source=mission: the route, the thread that watches the mission, and why the
+        # companion stops for the route (hold, goal: read by the I/O thread's tick).
+        self._mission: Mission | None = None
+        self._route: RouteFollower | None = None
+        self._mission_changed: str | None = None
+        self._watch_stop = threading.Event()
+        self._watcher: threading.Thread | None = None
+        self._route_stop: str | None = None
+        self._reset_route_state()
+
+    def _reset_route_state(self) -> None:
+        self._source = COMMAND_SOURCES.index("driver")
+        self._source_said: tuple[int, str | None] | None = None  # what the log last said
+        self._switch_rest: tuple[int, int] | None = None  # (follow, command) switch positions at rest
+        self._switches_moved = safety.Held(MODE_SWITCH_DEBOUNCE_S)
+        self._route_place = (0.0, 0.0, 0.0)
 
     def _reset_safety(self) -> None:
         cfg = self.config
@@ -316,6 +355,8 @@ class TraxxasRobot(Robot):
             names += [NOISE_COLUMN, TAKEOVER_COLUMN, HEADING_COLUMN]
         if self.config.record_sticks:
             names += list(STICK_COLUMNS)
+        if self.config.command_source == "mission" and self.config.record_route:
+            names += [COMMAND_SOURCE_COLUMN, *ROUTE_COLUMNS]
         return dict.fromkeys(names, float)
 
     @cached_property
@@ -390,6 +431,8 @@ class TraxxasRobot(Robot):
                 link.request_telemetry()
             self._params = self._check_autopilot(link)
             self._gesture_guard = steering_gesture_guard(cfg, self._params)
+            if cfg.command_source == "mission":
+                self._load_mission(link)
             if cfg.arm_on_connect:
                 link.set_armed(True)
             for name, cam in self.cameras.items():
@@ -414,6 +457,8 @@ class TraxxasRobot(Robot):
         self._warned.clear()
         self._link = link
         link.set_control(self._control_tick, self._neutral, cfg.safe_neutral_s, self._next_deadline)
+        if cfg.command_source == "mission":
+            self._start_mission_watch(link)
         state = link.state()
         logger.info(
             "%s connected on %s (mode %s, %s)",
@@ -535,6 +580,7 @@ class TraxxasRobot(Robot):
         if link is None:
             raise DeviceNotConnectedError(f"{self} is not connected")
         self._link = None
+        self._stop_mission_watch()
         neutral = dict(self._neutral)
         release = dict.fromkeys(self._neutral)
         overriding = link.overriding
@@ -702,6 +748,9 @@ class TraxxasRobot(Robot):
         if self._switch_away.update(not self._drives_in(switch), now):
             stop = f"{safety.NOT_DRIVING_MODE}: the mode switch selects {switch}"
             return (stop, True, False, switch_up), False
+        route_stop = self._route_stop  # one read: get_observation sets it
+        if route_stop is not None:
+            return (route_stop, True, False, switch_up), False
         moved = self._takeover.update(sticks, now) if self._detect_takeover() else False
         return ((safety.TAKEOVER if moved else None), True, calm, switch_up), False
 
@@ -892,6 +941,9 @@ class TraxxasRobot(Robot):
             obs[HEADING_COLUMN] = self._heading(state, now)
         if self.config.record_sticks:
             obs.update(zip(STICK_COLUMNS, self._sticks(state, now), strict=True))
+        if self.config.command_source == "mission" and self.config.record_route:
+            obs[COMMAND_SOURCE_COLUMN] = float(self._source)
+            obs.update(zip(ROUTE_COLUMNS, self._route_place, strict=True))
         for name, cam in self.cameras.items():
             try:
                 obs[name] = cam.read_latest(max_age_ms=self.config.camera_max_age_ms)
@@ -999,6 +1051,11 @@ class TraxxasRobot(Robot):
             logger.warning(message)
 
     def _command(self, state: VehicleState, now: float) -> int:
+        if self.config.command_source == "mission":
+            return self._mission_command(state, now)
+        return self._switch_command(state, now)
+
+    def _switch_command(self, state: VehicleState, now: float) -> int:
         """The command switch; while the transmitter is not heard, the last command read (the
         frame is flagged by takeover.pos and a warning, never silently turned into `follow`)."""
         if self._radio_fault(state, now) is not None:
@@ -1011,6 +1068,187 @@ class TraxxasRobot(Robot):
                 self.config.command_positions[switch_position(rc[ch.command_switch - 1], 3)]
             )
         return self._command_value
+
+    # ---------------------------------------------------------------- the mission's route
+    def _load_mission(self, link: MavlinkLink) -> None:
+        """Read the autopilot's mission (never changing it) and make its route; refuse to
+        connect without one: a truck told to drive a mission must not guess one."""
+        cfg = self.config
+        transfer = link_transfer(link, timeout_s=min(1.0, cfg.connect_timeout_s), retries=5)
+        try:
+            mission = transfer.download()
+        except MissionError as e:
+            raise TruckSetupError(
+                f"--robot.command_source=mission, but the autopilot's mission could not be read: {e}"
+            ) from e
+        finally:
+            close_transfer(link, transfer)
+        waypoints = mission.waypoints()
+        if not waypoints:
+            raise TruckSetupError(
+                f"--robot.command_source=mission, but the autopilot's mission has no waypoint "
+                f"({len(mission.items)} items, home included): plan a route in Mission Planner or "
+                f"QGroundControl and write it to the vehicle, or use --robot.command_source=driver"
+            )
+        self._mission = mission
+        self._route = RouteFollower(waypoints, cfg.route)
+        self._mission_changed = None
+        self._route_stop = None
+        self._reset_route_state()
+        turns = [COMMAND_NAMES[self._route.command_at(k)] for k in range(1, len(waypoints) - 1)]
+        logger.info(
+            "mission %s: %d waypoints, commands at waypoints 2..%d: %s (waypoint 1's depends on "
+            "where the truck starts); fallback when unsure: %s",
+            mission.fingerprint,
+            len(waypoints),
+            len(waypoints) - 1,
+            ", ".join(turns) or "none",
+            cfg.route_fallback,
+        )
+
+    def _start_mission_watch(self, link: MavlinkLink) -> None:
+        self._watch_stop.clear()
+        transfer = link_transfer(link, timeout_s=1.0, retries=2)
+        self._watcher = threading.Thread(
+            target=self._watch_mission, args=(link, transfer), name="mission-watch", daemon=True
+        )
+        self._watcher.start()
+
+    def _stop_mission_watch(self) -> None:
+        self._watch_stop.set()
+        if self._watcher is not None:
+            self._watcher.join(3.0)
+            self._watcher = None
+
+    def _watch_mission(self, link: MavlinkLink, transfer: MissionTransfer) -> None:
+        """Notice a mission changed while driving: ArduPilot announces none (this firmware's
+        MISSION_CURRENT has no mission_id), so it is read again every mission_check_s, and at
+        once when MISSION_CURRENT's item count or id changes. An upload in progress (ArduPilot
+        refuses to be read meanwhile) counts as a change."""
+        assert self._mission is not None
+        fingerprint = self._mission.fingerprint
+        total = len(self._mission.items) - 1  # MISSION_CURRENT.total leaves home out
+        first_id: int | None = None
+        next_read = time.monotonic() + self.config.mission_check_s
+        try:
+            while not self._watch_stop.wait(MISSION_POLL_S) and self._mission_changed is None:
+                state = link.state()
+                if first_id is None and state.mission_current_at is not None:
+                    first_id = state.mission_id
+                if state.mission_current_at is not None and state.mission_total != total:
+                    self._mission_changes(f"MISSION_CURRENT counts {state.mission_total} items, not {total}")
+                elif first_id and state.mission_id != first_id:
+                    self._mission_changes(
+                        f"MISSION_CURRENT's mission_id is {state.mission_id}, not {first_id}"
+                    )
+                elif time.monotonic() >= next_read:
+                    next_read = time.monotonic() + self.config.mission_check_s
+                    try:
+                        now = transfer.download()
+                    except MissionBusy as e:
+                        self._mission_changes(str(e))
+                        continue
+                    except MissionError as e:
+                        logger.warning("the mission could not be read again (%s): it is checked again", e)
+                        continue
+                    if now.fingerprint != fingerprint:
+                        self._mission_changes(f"mission {now.fingerprint} is not {fingerprint}")
+        finally:
+            close_transfer(link, transfer)
+
+    def _mission_changes(self, detail: str) -> None:
+        self._mission_changed = f"{MISSION_CHANGED} ({detail})"
+        logger.warning(
+            "%s: the route's commands stop for this connection (fallback: %s); reconnect to drive the new mission",
+            self._mission_changed,
+            self.config.route_fallback,
+        )
+
+    def _fix(self, state: VehicleState, now: float) -> Fix:
+        gps_fresh = state.gps_raw_at is not None and now - state.gps_raw_at <= GPS_RAW_MAX_AGE_S
+        position = self._fresh(state.gps_at, now) and state.lat is not None
+        heading = state.yaw_deg if self._fresh(state.attitude_at, now) else None
+        if heading is None and position:
+            heading = state.position_hdg
+        return Fix(
+            state.lat if position else None,
+            state.lon if position else None,
+            heading,
+            state.gps_fix_type if gps_fresh else None,
+            state.gps_h_acc_m if gps_fresh else None,
+            state.gps_hdop if gps_fresh else None,
+        )
+
+    def _driver_overrides(self, state: VehicleState, now: float) -> bool:
+        """The driver's switches moved away from where they rested (at the first fresh radio
+        reading after connect) for MODE_SWITCH_DEBOUNCE_S: the driver gives the command."""
+        if self._radio_fault(state, now) is not None:
+            return False  # not heard: no new wish of the driver's
+        ch, rc = self.config.channels, state.rc_channels
+        follow = switch_position(rc[ch.follow_switch - 1], 2) if ch.follow_switch is not None else 0
+        position = (follow, switch_position(rc[ch.command_switch - 1], 3))
+        if self._switch_rest is None:
+            self._switch_rest = position
+            logger.info(
+                "the mission gives the command while the command switches stay where they are now "
+                "(follow switch %s, command switch position %d); move one to give it yourself",
+                "n/a" if ch.follow_switch is None else ("high" if follow else "low"),
+                position[1],
+            )
+        return self._switches_moved.update(position != self._switch_rest, now)
+
+    def _mission_command(self, state: VehicleState, now: float) -> int:
+        """The route's command unless the driver's switches override it; when the route is
+        unsure, the driver's switch (or a hold: route_fallback)."""
+        assert self._route is not None
+        driver = self._switch_command(state, now)
+        overridden = self._driver_overrides(state, now)
+        route = (
+            RouteCommand(None, self._mission_changed, self._route.target + 1)
+            if self._mission_changed is not None
+            else self._route.update(self._fix(state, now))
+        )
+        if route.north is not None and route.east is not None:
+            self._route_place = (float(route.target), route.north, route.east)
+        if route.goal:
+            self._route_stop = safety.MISSION_GOAL
+            source, command, why = "goal", FOLLOW, None
+        elif overridden:
+            source, command, why = "driver", driver, "the driver's switch"
+        elif route.command is None:
+            source, command, why = "fallback", driver, route.unsure
+        else:
+            source, command, why = "mission", route.command, None
+        if self.config.route_fallback == "hold" and not route.goal:
+            # the driver giving the command needs no hold: the route's doubt is not theirs
+            unsure = route.command is None and not overridden
+            self._route_stop = f"{safety.ROUTE_UNSURE}: {route.unsure}" if unsure else None
+        self._say_source(COMMAND_SOURCES.index(source), why, command, route)
+        return command
+
+    def _say_source(self, source: int, why: str | None, command: int, route: RouteCommand) -> None:
+        """Log each change of the command's source (and of why the route is unsure)."""
+        self._source = source
+        said = (source, why.split(" (")[0] if why else None)
+        if said == self._source_said:
+            return
+        self._source_said = said
+        name = COMMAND_SOURCES[source]
+        if name == "fallback":
+            then = (
+                "the truck holds"
+                if self.config.route_fallback == "hold"
+                else "the driver's switch gives the command"
+            )
+            logger.warning("route unsure at waypoint %d: %s; %s", route.target, why, then)
+        elif name == "goal":
+            logger.warning(
+                "mission goal reached: the companion stops driving (reconnect to drive the mission again)"
+            )
+        elif name == "driver":
+            logger.info("the driver's switch overrides the mission (%s)", COMMAND_NAMES[command])
+        else:
+            logger.info("the mission gives the command (to waypoint %d)", route.target)
 
     def _step_noise(self, now: float) -> None:
         # Stepped once per frame (at observation time) so the frame's row shows the noise that
