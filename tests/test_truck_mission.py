@@ -310,7 +310,7 @@ def make_config(rover: FakeRover) -> TraxxasRobotConfig:
 
 def test_connect_refuses_a_mission_without_waypoints(truck):
     robot = mission_robot(truck)
-    with pytest.raises(TruckSetupError, match="mission has no waypoint.*Mission Planner"):
+    with pytest.raises(TruckSetupError, match=r"mission has no waypoint.*Mission Planner"):
         robot.connect()
     assert not robot.is_connected
 
