@@ -16,6 +16,13 @@ every frame counts as autonomous and the report says so).
 - a missed turn: a `left`/`right` command during which the heading never turned that way by
   `--turn_deg` (45) from where it was when the command was given; a command still held when the
   episode ends is judged on the frames it had.
+
+A drive recorded on a mission (the truck with `--robot.command_source=mission`) also has
+`command_source.pos` (which source gave each command: frames per source are reported) and
+`route_north.pos` / `route_east.pos` (the truck's place from GLOBAL_POSITION_INT, metres from
+the mission's waypoint 1): each such episode gets a map, `episode_NNN_map.png`, of the path
+driven coloured by command, with the frames the route fell back to the driver marked and, given
+`--mission=FILE` (the mission as a QGC WPL 110 file, Mission Planner's "Save WP File"), the route.
 """
 
 import argparse
@@ -31,6 +38,8 @@ from lerobot_cil.contract import (
     ACTION_KEY,
     COMMAND_COLUMN,
     COMMAND_NAMES,
+    COMMAND_SOURCE_COLUMN,
+    COMMAND_SOURCES,
     FOLLOW,
     HEADING_COLUMN,
     INTERVENTION_COLUMN,
@@ -44,6 +53,7 @@ from lerobot_cil.contract import (
 
 TAKEOVER_COLUMN = "takeover.pos"  # the truck's name for an intervention (truck/traxxas.py)
 TURN_DEG = 45.0
+ROUTE_NORTH, ROUTE_EAST = "route_north.pos", "route_east.pos"  # the truck's names (truck/traxxas.py)
 
 
 @dataclass
@@ -58,6 +68,9 @@ class Drive:
     intervention: np.ndarray | None
     steering: np.ndarray | None = None
     throttle: np.ndarray | None = None
+    source: np.ndarray | None = None  # index into COMMAND_SOURCES, per frame
+    north: np.ndarray | None = None  # metres from the mission's waypoint 1
+    east: np.ndarray | None = None
 
     @property
     def time(self) -> np.ndarray:
@@ -88,9 +101,13 @@ class Summary:
     commands: dict[str, int] = field(default_factory=lambda: {n: 0 for n in COMMAND_NAMES[1:]})
     turns: int = 0
     missed_turns: int | None = 0
+    command_sources: dict[str, int] | None = None  # frames per source of the command (a mission drive)
 
     def add(self, other: "Summary") -> None:
         self.episodes += other.episodes
+        if other.command_sources is not None:
+            mine = self.command_sources or dict.fromkeys(COMMAND_SOURCES, 0)
+            self.command_sources = {k: mine[k] + other.command_sources[k] for k in COMMAND_SOURCES}
         for name in ("duration_s", "distance_m", "autonomous_s", "autonomous_m", "interventions", "turns"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
         for name, count in other.commands.items():
@@ -166,6 +183,8 @@ def summarize(drive: Drive, turns: list[Turn]) -> Summary:
     for _, _, value in runs(drive.command):
         if int(value) != FOLLOW:
             summary.commands[COMMAND_NAMES[int(value)]] += 1
+    if drive.source is not None:
+        summary.command_sources = {n: int((drive.source == k).sum()) for k, n in enumerate(COMMAND_SOURCES)}
     summary.rates()
     return summary
 
@@ -226,6 +245,9 @@ def read_drives(root: Path) -> tuple[list[Drive], dict[str, Any]]:
                 intervention=None if human is None else human > 0.5,
                 steering=None if action is None else column(action[rows], actions, STEERING_COLUMN),
                 throttle=None if action is None else column(action[rows], actions, THROTTLE_COLUMN),
+                source=None if (src := column(s, names, COMMAND_SOURCE_COLUMN)) is None else np.round(src),
+                north=column(s, names, ROUTE_NORTH),
+                east=column(s, names, ROUTE_EAST),
             )
         )
     return drives, notes
@@ -241,8 +263,23 @@ def _names(feature: dict | None) -> list[str]:
 # ------------------------------------------------------------------------------ writing the report
 
 
-def report(root: Path, output: Path, turn_deg: float = TURN_DEG) -> dict[str, Any]:
+def mission_route(path: Path) -> list[tuple[float, float]]:
+    """The waypoints of a mission file as (north, east) metres from waypoint 1, the frame the
+    truck records its place in."""
+    from lerobot_cil.truck.mission import LocalFrame, read_waypoints_file
+
+    waypoints = read_waypoints_file(path).waypoints()
+    if not waypoints:
+        raise ValueError(f"{path}: the mission has no waypoint")
+    frame = LocalFrame(*waypoints[0])
+    return [frame.to_ne(*w) for w in waypoints]
+
+
+def report(
+    root: Path, output: Path, turn_deg: float = TURN_DEG, mission: Path | None = None
+) -> dict[str, Any]:
     drives, notes = read_drives(root)
+    route = mission_route(mission) if mission is not None else None
     output.mkdir(parents=True, exist_ok=True)
     episodes, turns, total = [], [], Summary()
     for drive in drives:
@@ -251,7 +288,11 @@ def report(root: Path, output: Path, turn_deg: float = TURN_DEG) -> dict[str, An
         total.add(summary)
         plot = output / f"episode_{drive.episode:03d}.png"
         plot_drive(drive, drive_turns, plot)
-        episodes.append({"episode": drive.episode, **asdict(summary), "plot": plot.name})
+        entry = {"episode": drive.episode, **asdict(summary), "plot": plot.name}
+        if drive.north is not None and drive.east is not None:
+            entry["map"] = f"episode_{drive.episode:03d}_map.png"
+            plot_map(drive, route, output / entry["map"])
+        episodes.append(entry)
         turns += drive_turns
     result = {
         "dataset": str(root),
@@ -299,6 +340,15 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     lines += [row(str(e["episode"]), e) for e in result["episodes"]]
     lines += [row("**all**", result["overall"]), ""]
+    if result["overall"].get("command_sources"):
+        lines += ["Frames by the source of their command (a drive on a mission):", ""]
+        lines += ["| episode | " + " | ".join(COMMAND_SOURCES) + " | map |"]
+        lines += ["|---:|" + "---:|" * len(COMMAND_SOURCES) + "---|"]
+        for e in result["episodes"]:
+            counts = e.get("command_sources") or {}
+            cells = " | ".join(str(counts.get(n, 0)) for n in COMMAND_SOURCES)
+            lines.append(f"| {e['episode']} | {cells} | {e.get('map', '')} |")
+        lines.append("")
     if result["turn_commands"]:
         lines += ["| episode | command | from (s) | to (s) | turned (deg) | missed | intervention |"]
         lines += ["|---:|---|---:|---:|---:|---|---|"]
@@ -347,6 +397,47 @@ def plot_drive(drive: Drive, turns: list[Turn], path: Path) -> None:
     plt.close(fig)
 
 
+COMMAND_COLOURS = {"follow": "tab:grey", "left": "tab:blue", "straight": "tab:green", "right": "tab:red"}
+
+
+def plot_map(drive: Drive, route: list[tuple[float, float]] | None, path: Path) -> None:
+    """The path driven, coloured by command, over the mission's route (east right, north up)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    assert drive.north is not None and drive.east is not None
+    fig, ax = plt.subplots(figsize=(7, 7))
+    if route is not None:
+        east, north = [p[1] for p in route], [p[0] for p in route]
+        ax.plot(east, north, "k--", lw=1, label="mission route")
+        for k, (n, e) in enumerate(route, start=1):
+            ax.plot(e, n, "ko", ms=5)
+            ax.annotate(str(k), (e, n), textcoords="offset points", xytext=(5, 5), fontsize=9)
+    ax.plot(drive.east, drive.north, color="black", lw=0.5, alpha=0.5)
+    for index, name in enumerate(COMMAND_NAMES):
+        at = drive.command == index
+        if at.any():
+            ax.scatter(drive.east[at], drive.north[at], s=8, color=COMMAND_COLOURS[name], label=name)
+    if drive.source is not None:
+        for name, marker in (("fallback", "x"), ("driver", "+")):
+            at = drive.source == COMMAND_SOURCES.index(name)
+            if at.any():
+                label = (
+                    "route unsure: the driver's command" if name == "fallback" else "the driver's override"
+                )
+                ax.scatter(drive.east[at], drive.north[at], s=30, marker=marker, color="black", label=label)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("east (m from waypoint 1)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(f"episode {drive.episode}: path driven and commands")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="lerobot-cil drive-report", description=__doc__.split("\n")[0])
     parser.add_argument(
@@ -357,6 +448,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--output", default="outputs/drive_report", help="report folder")
     parser.add_argument("--turn_deg", type=float, default=TURN_DEG, help="heading change that makes a turn")
+    parser.add_argument(
+        "--mission", default=None, help="the mission driven, a QGC WPL 110 file: drawn on the maps"
+    )
     args = parser.parse_args(argv)
     if not 0 < args.turn_deg < 360:
         parser.error(f"--turn_deg must be in (0, 360), got {args.turn_deg}")
@@ -368,8 +462,8 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(args.root)
     output = Path(args.output)
     try:
-        result = report(root, output, args.turn_deg)
-    except (FileNotFoundError, ValueError) as e:
+        result = report(root, output, args.turn_deg, Path(args.mission) if args.mission else None)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:  # RuntimeError: MissionError
         print(f"lerobot-cil drive-report: {e}", file=sys.stderr)
         return 1
     print(markdown(result))

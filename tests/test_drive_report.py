@@ -136,3 +136,44 @@ def test_clear_errors_for_a_missing_dataset_or_columns(tmp_path, capsys):
     dataset.finalize()
     assert main([f"--dataset.root={root}", f"--output={tmp_path / 'out'}"]) == 1
     assert "needs ['command.pos']" in capsys.readouterr().err
+
+
+def test_a_mission_drive_gets_a_map_and_frames_by_command_source(tmp_path, capsys):
+    from lerobot_cil.contract import COMMAND_SOURCE_COLUMN, COMMAND_SOURCES
+    from lerobot_cil.truck.mission import LocalFrame, mission_from_waypoints, write_waypoints_file
+
+    # North 30 m, then right: 10 frames follow, 10 right near the turn, 10 east; 5 of the middle
+    # ones fell back to the driver, 2 at the end the driver's override.
+    drive = episode([(FOLLOW, 10), (RIGHT, 10), (FOLLOW, 10)])
+    drive["route_north.pos"] = np.concatenate(
+        [np.linspace(0, 20, 10), np.linspace(22, 30, 10), np.full(10, 30.0)]
+    )
+    drive["route_east.pos"] = np.concatenate([np.zeros(20), np.linspace(2, 20, 10)])
+    source = np.full(30, float(COMMAND_SOURCES.index("mission")))
+    source[12:17] = COMMAND_SOURCES.index("fallback")
+    source[28:] = COMMAND_SOURCES.index("driver")
+    drive[COMMAND_SOURCE_COLUMN] = source
+    columns = (
+        HEADING_COLUMN,
+        INTERVENTION_COLUMN,
+        COMMAND_SOURCE_COLUMN,
+        "route_north.pos",
+        "route_east.pos",
+    )
+    root = write_drive(tmp_path / "mission", [drive], columns)
+    wp1 = LocalFrame(-35.36, 149.16)
+    mission = tmp_path / "route.waypoints"
+    write_waypoints_file(
+        mission, mission_from_waypoints([wp1.to_latlon(*p) for p in [(0, 0), (30, 0), (30, 20)]])
+    )
+    out = tmp_path / "out"
+    assert main([f"--dataset.root={root}", f"--output={out}", f"--mission={mission}"]) == 0
+    result = json.loads((out / "report.json").read_text())
+    assert result["episodes"][0]["command_sources"] == {"driver": 2, "mission": 23, "fallback": 5, "goal": 0}
+    assert result["overall"]["command_sources"] == result["episodes"][0]["command_sources"]
+    assert result["episodes"][0]["map"] == "episode_000_map.png"
+    assert (out / "episode_000_map.png").stat().st_size > 5000
+    assert "| 0 | 2 | 23 | 5 | 0 | episode_000_map.png |" in (out / "report.md").read_text()
+    (tmp_path / "bad.waypoints").write_text("not a mission\n")
+    assert main([f"--dataset.root={root}", f"--output={out}", f"--mission={tmp_path / 'bad.waypoints'}"]) == 1
+    assert "not a QGC WPL 110" in capsys.readouterr().err

@@ -36,7 +36,9 @@ from lerobot_cil.truck.mission import (
     close_transfer,
     link_transfer,
     mission_from_waypoints,
+    read_waypoints_file,
     turn_command,
+    write_waypoints_file,
 )
 from lerobot_cil.truck.testing import drive_until, wait_until
 from lerobot_cil.truck.traxxas import ROUTE_COLUMNS, TraxxasRobot, TruckSetupError
@@ -172,6 +174,19 @@ def test_near_the_good_thresholds_the_route_is_sure():
     assert follower.update(fix_at(20, 7.9, 0, h_acc_m=2.9)).unsure is None
     assert follower.update(fix_at(20, 0, 0, h_acc_m=None, hdop=2.4)).unsure is None
     assert follower.update(fix_at(20, 0, 95)).unsure is None  # 95° < 100° off the leg
+
+
+def test_a_waypoint_file_round_trips_and_a_wrong_file_is_refused(tmp_path):
+    mission = mission_from_waypoints(latlon(ROUTE_NE), home=ORIGIN.to_latlon(-5, 0))
+    path = tmp_path / "route.waypoints"
+    write_waypoints_file(path, mission)
+    assert path.read_text().splitlines()[0] == "QGC WPL 110"
+    back = read_waypoints_file(path)
+    assert back.fingerprint == mission.fingerprint
+    assert flat(back.waypoints()) == pytest.approx(flat(mission.waypoints()), abs=1e-8)
+    (tmp_path / "plan.json").write_text('{"fileType": "Plan"}')
+    with pytest.raises(MissionError, match="not a QGC WPL 110"):
+        read_waypoints_file(tmp_path / "plan.json")
 
 
 def test_settings_are_checked_and_an_empty_route_refused():

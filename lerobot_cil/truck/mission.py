@@ -23,10 +23,12 @@ Positions are metres north/east of the mission's first waypoint on a flat-earth 
 import hashlib
 import logging
 import math
+import os
 import queue
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from lerobot_cil.contract import FOLLOW, LEFT, RIGHT, STRAIGHT
@@ -116,6 +118,52 @@ def mission_from_waypoints(
         MissionItem(k, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, lat, lon, 0.0)
         for k, (lat, lon) in enumerate(waypoints, start=1)
     ]
+    return Mission(tuple(items))
+
+
+# ---------------------------------------------------------------- files
+WPL_HEADER = "QGC WPL 110"  # the waypoint file Mission Planner saves and QGroundControl imports
+
+
+def write_waypoints_file(path: str | os.PathLike, mission: Mission) -> None:
+    """`mission` as a QGC WPL 110 file: one tab-separated line per item (seq, current, frame,
+    command, param1..4, lat, lon, alt, autocontinue), item 0 home."""
+    lines = [WPL_HEADER]
+    for i in mission.items:
+        fields = [
+            i.seq,
+            int(i.seq == 0),
+            i.frame,
+            i.command,
+            *i.params,
+            f"{i.lat:.8f}",
+            f"{i.lon:.8f}",
+            i.alt,
+            1,
+        ]
+        lines.append("\t".join(str(f) for f in fields))
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def read_waypoints_file(path: str | os.PathLike) -> Mission:
+    """A QGC WPL 110 file (Mission Planner's "Save WP File"); a clear error for anything else."""
+    text = Path(path).read_text().splitlines()
+    if not text or not text[0].strip().startswith("QGC WPL 110"):
+        raise MissionError(
+            f"{path}: not a QGC WPL 110 waypoint file (first line {text[0] if text else ''!r})"
+        )
+    items = []
+    for n, line in enumerate(text[1:], start=2):
+        if not line.strip():
+            continue
+        f = line.split()
+        if len(f) != 12:
+            raise MissionError(f"{path}:{n}: expected 12 fields, got {len(f)}: {line!r}")
+        seq, _, frame, command = (int(float(x)) for x in f[:4])
+        p1, p2, p3, p4, lat, lon, alt = (float(x) for x in f[4:11])
+        items.append(MissionItem(seq, command, frame, lat, lon, alt, (p1, p2, p3, p4)))
+    if [i.seq for i in items] != list(range(len(items))):
+        raise MissionError(f"{path}: items are not numbered 0, 1, 2, ...")
     return Mission(tuple(items))
 
 
