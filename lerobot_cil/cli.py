@@ -65,6 +65,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "lerobot_cil.drive_report",
         "the paper's truck report of a recorded drive: time, distance, interventions, missed turns",
     ),
+    "town-mission": (
+        "lerobot_cil.sim.mission",
+        "a cil_town route as an autopilot mission file (QGC WPL 110), to try a policy on it in the simulator and on the truck",
+    ),
     "fake-autopilot": (
         "lerobot_cil.truck.fake_autopilot",
         "a simulated ArduPilot Rover on MAVLink/UDP, for the truck without a truck",

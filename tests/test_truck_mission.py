@@ -134,6 +134,33 @@ def test_commands_before_each_turning_waypoint_advance_and_goal():
     assert not any(s[5] for s in steps if math.dist(s[:2], ROUTE_NE[-1]) > 2.5)
 
 
+def test_spline_waypoints_are_bends_without_a_decision_and_the_command_looks_past_them():
+    # North 30 m; a spline waypoint where the road bends 50° right; 6 m on, a plain one turning
+    # 90° left; 20 m on, the goal.
+    def ahead(p: tuple[float, float], bearing: float, metres: float) -> tuple[float, float]:
+        return p[0] + metres * math.cos(math.radians(bearing)), p[1] + metres * math.sin(
+            math.radians(bearing)
+        )
+
+    bend = (30.0, 0.0)
+    junction = ahead(bend, 50.0, 6.0)
+    route = [(0.0, 0.0), bend, junction, ahead(junction, -40.0, 20.0)]
+    plain = RouteFollower(latlon(route))
+    plain.start = plain.points[0]
+    assert [plain.command_at(k) for k in (1, 2)] == [RIGHT, LEFT]  # as plain waypoints: 50°, -90°
+    shaped = mission_from_waypoints(latlon(route), shape={1})
+    assert shaped.shape_points() == [False, True, False, False]
+    follower = RouteFollower(latlon(route), RouteSettings(command_distance_m=10.0), shaped.shape_points())
+    assert [follower.command_at(k) for k in (1, 2)] == [FOLLOW, LEFT]
+    steps = drive(follower, route)
+    # The left at the junction is given 10 m before it along the route: 4 m before the bend.
+    before_bend = [st for st in steps if st[3] == 2]
+    assert {st[2] for st in before_bend if math.dist(st[:2], bend) > 4.5} == {FOLLOW}
+    assert {st[2] for st in before_bend if math.dist(st[:2], bend) < 3.5} == {LEFT}
+    assert {st[2] for st in steps if st[3] == 3} == {LEFT}
+    assert steps[-1][5] and not any(st[4] for st in steps)
+
+
 def test_a_passed_waypoint_counts_as_reached_and_the_driver_past_several_is_found_again():
     follower = RouteFollower(latlon(ROUTE_NE))
     follower.update(fix_at(0, 0, 0))

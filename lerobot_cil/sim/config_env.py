@@ -31,6 +31,10 @@ class CilTownEnvConfig(EnvConfig):
     observation_width: int = 200
     terminate_on_collision: bool = False
     goal_in_state: bool = False  # agent_pos += (goal.x, goal.y), for goal-conditional policies
+    # Drive a mission (QGC WPL 110 file, e.g. `lerobot-cil town-mission`) instead of the task's
+    # routes: the route and its commands come from it, as on the truck (sim/mission.py).
+    mission: str | None = None
+    mission_origin: list[float] | None = None  # [lat, lon] of the town's (0, 0); default SITL's home
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -77,6 +81,8 @@ class CilTownEnvConfig(EnvConfig):
             "episode_length": self.episode_length,
             "terminate_on_collision": self.terminate_on_collision,
             "goal_in_state": self.goal_in_state,
+            "mission": self.mission,
+            "mission_origin": None if self.mission_origin is None else tuple(self.mission_origin),
         }
 
     def create_envs(

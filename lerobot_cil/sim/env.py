@@ -8,6 +8,10 @@ episode as a failure (`info["off_map"]`); `info["<infraction>_onset"]` marks the
 infraction is counted (with the benchmark's hysteresis). With `goal_in_state`,
 `agent_pos` also holds the goal vector (`goal.x`, `goal.y`), as `lerobot-cil collect
 --goal_columns=true` records it, for the goal-conditional baseline of the paper's Table 1.
+With `mission` (a QGC WPL 110 file, e.g. from `lerobot-cil town-mission`, placed on the town by
+`mission_origin`), every episode drives that mission: the route from its first waypoint to its
+last, and the commands from the truck's route follower (sim/mission.py) instead of the planner,
+which gives them only while the mission's route is unsure (`info["command_source"]`).
 """
 
 from typing import Any, ClassVar
@@ -45,6 +49,8 @@ class CilTownEnv(gym.Env):
         terminate_on_collision: bool = False,
         goal_in_state: bool = False,
         town_overrides: dict[str, Any] | None = None,
+        mission: str | None = None,
+        mission_origin: tuple[float, float] | None = None,
     ):
         super().__init__()
         if route_task not in TASKS:
@@ -52,6 +58,14 @@ class CilTownEnv(gym.Env):
         if episode_length is not None and episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {episode_length}")
         self.town = make_town(task, **(town_overrides or {}))
+        self.mission = None
+        if mission is not None:
+            from lerobot_cil.sim.mission import SITL_HOME
+            from lerobot_cil.truck.mission import read_waypoints_file
+
+            self.mission = read_waypoints_file(mission)  # a clear error for a wrong file, at once
+            self.mission_origin = tuple(mission_origin or SITL_HOME)
+        self._commands = None
         if episode_length is None:
             episode_length = episode_cap(self.town, fps)
         self.task = task
@@ -93,7 +107,13 @@ class CilTownEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        route = task_route(self.town, self.route_task, self._rng)
+        if self.mission is not None:
+            from lerobot_cil.sim.mission import MissionCommands, mission_route
+
+            route = mission_route(self.town, self.mission, self.mission_origin)
+            self._commands = MissionCommands(self.mission, self.mission_origin)
+        else:
+            route = task_route(self.town, self.route_task, self._rng)
         name = self.weathers[int(self._rng.integers(len(self.weathers)))]
         if self._renderer is None:
             from lerobot_cil.sim.render import TownRenderer
@@ -110,8 +130,20 @@ class CilTownEnv(gym.Env):
             renderer=self._renderer,
         )
         self._steps = 0
+        source = self._mission_command()
         obs = self._observe()
-        return obs, {"weather": name, "route_length": route.length, "is_success": False}
+        info = {"weather": name, "route_length": route.length, "is_success": False}
+        return obs, info if source is None else {**info, "command_source": source}
+
+    def _mission_command(self) -> str | None:
+        """With a mission: its command for the car now (the planner's while it is unsure)."""
+        if self._commands is None:
+            return None
+        state = self.sim.ego.state
+        heading = float(self.sim.state((HEADING_COLUMN,))[0])
+        result = self._commands.update(state.position, heading)
+        self.sim.command_override = result.command
+        return "mission" if result.command is not None else "fallback"
 
     def step(self, action):
         if self.sim is None:
@@ -121,6 +153,7 @@ class CilTownEnv(gym.Env):
             raise ValueError(f"action must be (steering.pos, throttle.pos), got shape {action.shape}")
         result = self.sim.step(float(action[0]), float(action[1]))
         self._steps += 1
+        source = self._mission_command()
         obs = self._observe()
         hits = result.infractions
         collided = hits.collision_vehicle or hits.collision_pedestrian or hits.collision_static
@@ -134,6 +167,7 @@ class CilTownEnv(gym.Env):
             "off_map": bool(result.off_map),
             **result.infractions.as_dict(),
             **{f"{name}_onset": bool(v) for name, v in result.onsets.items()},
+            **({} if source is None else {"command_source": source}),
         }
         return obs, float(result.success), bool(terminated), bool(truncated), info
 

@@ -91,6 +91,9 @@ class Simulation:
     renderer: object | None = None  # a TownRenderer with its weather set: frames after every step
     ego: Vehicle = field(init=False)
     traffic: Traffic = field(init=False)
+    # The command from elsewhere than the planner (a mission: sim/mission.py), set every step by
+    # whoever gives it; None: the planner's.
+    command_override: int | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         if self.fps <= 0:
@@ -126,7 +129,7 @@ class Simulation:
 
     @property
     def command(self) -> int:
-        return self.progress.command
+        return self.progress.command if self.command_override is None else self.command_override
 
     @property
     def speed(self) -> float:

@@ -12,7 +12,8 @@ Two parts, both free of the robot:
   simulator's planner at junctions (sim/planner.py): `follow` along a leg, and from
   `command_distance_m` before a waypoint where the route turns `left`/`right` (|turn| at least
   `turn_min_deg`) or `straight` (|turn| at most `straight_max_deg`), held until the truck is
-  `command_after_m` along the next leg; a waypoint is reached within `reach_radius_m` or once
+  `command_after_m` past it; a spline waypoint (ArduPilot's "curve through here") is a point of
+  a bend and asks no decision; a waypoint is reached within `reach_radius_m` or once
   passed; the last one is the goal. When the route is unsure (no fix, a poor fix, far off the
   route, heading away from it) the answer says why and carries no command: the caller falls back.
 
@@ -42,6 +43,8 @@ MAV_MISSION_DENIED = 14  # ArduPilot's answer while a ground station uploads a m
 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 GLOBAL_FRAMES = {0, 3, 5, 6, 10, 11}  # x/y are latitude/longitude (degE7 in the *_INT frames)
 MAV_CMD_NAV_WAYPOINT = 16
+# "Curve through here" in ArduPilot: on a route, a shape point of a bend that asks no decision.
+MAV_CMD_NAV_SPLINE_WAYPOINT = 82
 # Mission items with a place the vehicle drives to (Rover: waypoints, loiters, splines).
 NAV_POSITION_COMMANDS = {16, 17, 18, 19, 31, 82}
 MISSION_MESSAGES = (
@@ -101,6 +104,10 @@ class Mission:
         the route: like Rover's AUTO mode, the route starts where the truck is."""
         return [(i.lat, i.lon) for i in self.items[1:] if i.is_waypoint]
 
+    def shape_points(self) -> list[bool]:
+        """For each of `waypoints()`: a spline waypoint, a point of a bend, never a decision."""
+        return [i.command == MAV_CMD_NAV_SPLINE_WAYPOINT for i in self.items[1:] if i.is_waypoint]
+
     @property
     def fingerprint(self) -> str:
         """Identifies the mission's content; item 0 (home) is left out, ArduPilot moves it on arming."""
@@ -109,13 +116,23 @@ class Mission:
 
 
 def mission_from_waypoints(
-    waypoints: list[tuple[float, float]], home: tuple[float, float] | None = None
+    waypoints: list[tuple[float, float]],
+    home: tuple[float, float] | None = None,
+    shape: set[int] | frozenset[int] = frozenset(),
 ) -> Mission:
-    """A mission of plain waypoints (seq 0 is home, as ArduPilot numbers them)."""
+    """A mission of waypoints (seq 0 is home, as ArduPilot numbers them); those whose index in
+    `waypoints` is in `shape` are spline waypoints."""
     home = home or waypoints[0]
     items = [MissionItem(0, MAV_CMD_NAV_WAYPOINT, 0, home[0], home[1], 0.0)]
     items += [
-        MissionItem(k, MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, lat, lon, 0.0)
+        MissionItem(
+            k,
+            MAV_CMD_NAV_SPLINE_WAYPOINT if k - 1 in shape else MAV_CMD_NAV_WAYPOINT,
+            MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            lat,
+            lon,
+            0.0,
+        )
         for k, (lat, lon) in enumerate(waypoints, start=1)
     ]
     return Mission(tuple(items))
@@ -415,16 +432,19 @@ class RouteFollower:
 
     waypoints: list[tuple[float, float]]  # (lat, lon)
     settings: RouteSettings = field(default_factory=RouteSettings)
+    shape: list[bool] | None = None  # per waypoint: a shape point (spline waypoint), no decision
 
     def __post_init__(self) -> None:
         if len(self.waypoints) < 1:
             raise MissionError("the mission has no waypoint to drive to")
+        if self.shape is not None and len(self.shape) != len(self.waypoints):
+            raise ValueError(f"shape has {len(self.shape)} flags for {len(self.waypoints)} waypoints")
         self.frame = LocalFrame(*self.waypoints[0])
         self.points = [self.frame.to_ne(*p) for p in self.waypoints]
         self.start: tuple[float, float] | None = None  # where the route began: the first leg's start
         self.target = 0  # index into points of the waypoint driven to
         self.goal = False
-        self._held: tuple[int, int] | None = None  # (command, waypoint index) held after a turn
+        self._held: tuple[int, tuple[float, float]] | None = None  # (command, waypoint) after a turn
 
     def leg(self, k: int) -> tuple[tuple[float, float], tuple[float, float]]:
         """The leg that ends at waypoint k (the first starts where the route began)."""
@@ -444,6 +464,8 @@ class RouteFollower:
         return angle_diff(bearing_deg(a, b), bearing_deg(b, self.points[k + 1]))
 
     def command_at(self, k: int) -> int:
+        if self.shape is not None and self.shape[k]:
+            return FOLLOW
         turn = self.turn_at(k)
         if turn is None:
             return FOLLOW
@@ -493,7 +515,7 @@ class RouteFollower:
             logger.info("mission goal (waypoint %d) reached", len(self.points))
             return RouteCommand(FOLLOW, None, len(self.points), True, **place)
         a, b = self.leg(self.target)
-        along, _, off = self._along(a, b, p)
+        _, _, off = self._along(a, b, p)
         if off > s.off_route_m and not self._relocate(p):
             return RouteCommand(
                 None,
@@ -502,13 +524,12 @@ class RouteFollower:
                 **place,
             )
         a, b = self.leg(self.target)
-        along, _, _ = self._along(a, b, p)
-        to_target = math.dist(p, b)
-        if self._held is not None and self._held[1] == self.target - 1 and along < s.command_after_m:
+        if self._held is not None and math.dist(p, self._held[1]) < s.command_after_m:
             return RouteCommand(self._held[0], None, self.target + 1, **place)
         self._held = None
-        if self.target + 1 < len(self.points) and to_target <= s.command_distance_m:
-            return RouteCommand(self.command_at(self.target), None, self.target + 1, **place)
+        ahead = self._decision_ahead(p)
+        if ahead is not None:
+            return RouteCommand(ahead, None, self.target + 1, **place)
         if (
             fix.heading_deg is not None
             and math.dist(a, b) > 1e-6
@@ -523,6 +544,18 @@ class RouteFollower:
                 **place,
             )
         return RouteCommand(FOLLOW, None, self.target + 1, **place)
+
+    def _decision_ahead(self, p: tuple[float, float]) -> int | None:
+        """The first left / straight / right at a waypoint within command_distance_m along the
+        route (past shape points and bends that ask none), or None."""
+        k, distance = self.target, math.dist(p, self.points[self.target])
+        while k + 1 < len(self.points) and distance <= self.settings.command_distance_m:
+            command = self.command_at(k)
+            if command != FOLLOW:
+                return command
+            distance += math.dist(self.points[k], self.points[k + 1])
+            k += 1
+        return None
 
     def _join(self, p: tuple[float, float], heading: float | None) -> None:
         """Where the route begins: on the first leg between waypoints that the truck stands on,
@@ -544,21 +577,28 @@ class RouteFollower:
         )
 
     def _advance(self, p: tuple[float, float]) -> None:
-        """Reached waypoints advance the target: within reach_radius_m, or passed (beyond the
-        end of the leg, as Rover's navigation counts an overshoot)."""
+        """Reached waypoints advance the target: within reach_radius_m, passed (beyond the end
+        of the leg, as Rover's navigation counts an overshoot), or cut: near it and within
+        reach_radius_m of the next leg (a turn driven inside the corner)."""
+        s = self.settings
         while not self.goal:
             a, b = self.leg(self.target)
             along, length, off = self._along(a, b, p)
-            if math.dist(p, b) > self.settings.reach_radius_m and not (
-                along >= length and off <= self.settings.off_route_m
-            ):
+            near = math.dist(p, b)
+            passed = along >= length and off <= s.off_route_m
+            cut = (
+                self.target + 1 < len(self.points)
+                and near <= s.off_route_m
+                and self._along(b, self.points[self.target + 1], p)[2] <= s.reach_radius_m
+            )
+            if near > s.reach_radius_m and not passed and not cut:
                 return
             command = self.command_at(self.target)
             logger.info("waypoint %d reached", self.target + 1)
             if self.target + 1 >= len(self.points):
                 self.goal = True
                 return
-            self._held = (command, self.target) if command != FOLLOW else None
+            self._held = (command, b) if command != FOLLOW else None
             self.target += 1
 
     def _relocate(self, p: tuple[float, float]) -> bool:

@@ -1091,7 +1091,7 @@ class TraxxasRobot(Robot):
                 f"QGroundControl and write it to the vehicle, or use --robot.command_source=driver"
             )
         self._mission = mission
-        self._route = RouteFollower(waypoints, cfg.route)
+        self._route = RouteFollower(waypoints, cfg.route, mission.shape_points())
         self._mission_changed = None
         self._route_stop = None
         self._reset_route_state()
