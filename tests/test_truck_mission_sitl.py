@@ -157,3 +157,34 @@ def test_a_mission_from_a_ground_station_commands_each_waypoint_and_falls_back_w
             assert "mission changed while driving" in caplog.text
         finally:
             robot.disconnect()
+
+
+def test_a_cil_town_mission_file_loads_into_arduPilot_as_written(tmp_path):
+    """`lerobot-cil town-mission`'s file, uploaded as a ground station would, reads back from
+    ArduPilot with its waypoints and spline waypoints (the bends) as written."""
+    from lerobot_cil.cli import main as cli
+    from lerobot_cil.truck.mavlink_link import MavlinkLink
+    from lerobot_cil.truck.mission import close_transfer, link_transfer, read_waypoints_file
+
+    path = tmp_path / "route.waypoints"
+    assert (
+        cli(["town-mission", "--town=town2", "--route_task=navigation", "--seed=1", f"--output={path}"]) == 0
+    )
+    written = read_waypoints_file(path)
+    assert any(written.shape_points()) and not all(written.shape_points())
+    with Sitl(params={"ARMING_CHECK": 0}, param_files=(ROVER_PARAM_FILE,)) as sitl:
+        # Before it has booted ArduPilot refuses any upload ("Only 0 items are supported").
+        assert sitl.wait(lambda s: any(t == "ArduPilot Ready" for _, _, t in s.statustexts), 20.0)
+        gcs = MissionTransfer(sitl._send, sitl.telemetry.subscribe(MISSION_MESSAGES))
+        gcs.upload(written)
+        link = MavlinkLink(sitl.companion_url, io_priority="normal")
+        link.open(10.0)
+        transfer = link_transfer(link)
+        try:
+            back = transfer.download()
+        finally:
+            close_transfer(link, transfer)
+            link.close()
+    assert back.shape_points() == written.shape_points()
+    got = [x for p in back.waypoints() for x in p]
+    assert got == pytest.approx([x for p in written.waypoints() for x in p], abs=1.5e-7)
