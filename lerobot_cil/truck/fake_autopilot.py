@@ -380,6 +380,15 @@ class FakeRover:
             if yaw_deg is not None:
                 self.yaw = (math.radians(yaw_deg) + math.pi) % (2 * math.pi) - math.pi
 
+    def load_mission(self, mission: Any) -> None:
+        """Store a `truck.mission.Mission` as if a ground station had uploaded it (home kept)."""
+        with self._lock:
+            self.mission = [self._home_item()] + [
+                (i.seq, i.frame, i.command, *i.params, round(i.lat * 1e7), round(i.lon * 1e7), i.alt)
+                for i in mission.items[1:]
+            ]
+            self.mission_uploads += 1
+
     def position(self) -> tuple[float, float]:
         """(lat, lon) now."""
         from lerobot_cil.truck.mission import LocalFrame
@@ -948,6 +957,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fs_gcs_enable", type=int, help="FS_GCS_ENABLE (over --params)")
     parser.add_argument("--rc_override_time", type=float, help="RC_OVERRIDE_TIME in s (over --params)")
     parser.add_argument("--gcs_sysid", type=int, help="MAV_GCS_SYSID (over --params)")
+    parser.add_argument(
+        "--mission",
+        help="a mission file (QGC WPL 110, e.g. from `lerobot-cil town-mission`) held at boot, as if "
+        "a ground station had uploaded it; the truck starts at its first waypoint",
+    )
     add_bool_flag(parser, "--wheel_encoder", help="report WHEEL_DISTANCE (WENC_TYPE 1, 10 Hz)")
     add_bool_flag(parser, "--no_gps", help="no GPS: VFR_HUD groundspeed reads 0 (indoors)")
     add_bool_flag(
@@ -977,6 +991,17 @@ def main(argv: list[str] | None = None) -> int:
         armed=not args.disarmed,
         gps=not args.no_gps,
     )
+    if args.mission:
+        from lerobot_cil.truck.mission import MissionError, read_waypoints_file
+
+        try:
+            mission = read_waypoints_file(args.mission)
+        except (OSError, MissionError) as e:
+            print(f"cannot read --mission {args.mission}: {e}")
+            return 2
+        rover.load_mission(mission)
+        if mission.waypoints():
+            rover.set_position(*mission.waypoints()[0])
     try:
         rover.start()
     except OSError as e:
