@@ -22,6 +22,7 @@ from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.fake_autopilot import FakeRover
 from lerobot_cil.truck.mavlink_link import MavlinkLink
 from lerobot_cil.truck.mission import (
+    MISSION_MESSAGES,
     NO_FIX,
     OFF_ROUTE,
     POOR_FIX,
@@ -271,6 +272,30 @@ def test_lost_replies_are_asked_again_and_a_silent_autopilot_is_a_clear_error(ro
             MissionError, match="no answer from the autopilot to MISSION_REQUEST_LIST in 4 tries"
         ):
             companion.download()
+
+
+def test_mission_messages_for_a_ground_station_on_our_system_id_are_not_ours():
+    """Mission Planner's default system id is the companion's (255): only messages addressed to
+    our component (or broadcast) reach a transfer."""
+    from lerobot_cil.truck.mavlink_link import import_mavutil
+    from lerobot_cil.truck.telemetry import Telemetry
+
+    mavlink = import_mavutil().mavlink
+    autopilot = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def received(msg):
+        return autopilot.decode(bytearray(msg.pack(autopilot)))
+
+    telemetry = Telemetry(255, 191, 1, 1)
+    inbox = telemetry.subscribe(MISSION_MESSAGES)
+    telemetry.handle(received(autopilot.mission_count_encode(255, 190, 7, 0)))  # the GCS's
+    telemetry.handle(received(autopilot.mission_count_encode(254, 191, 7, 0)))  # another system's
+    assert inbox.empty()
+    telemetry.handle(received(autopilot.mission_count_encode(255, 191, 3, 0)))
+    assert inbox.get_nowait().count == 3
+    telemetry.unsubscribe(inbox)
+    telemetry.handle(received(autopilot.mission_count_encode(255, 191, 3, 0)))
+    assert inbox.empty()
 
 
 def test_a_download_during_an_upload_is_denied_as_arduPilot_does(rover):

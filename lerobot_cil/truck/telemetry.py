@@ -154,8 +154,9 @@ class Telemetry:
         self._subscribers: list[tuple[frozenset[str], queue.Queue]] = []
 
     def subscribe(self, kinds: tuple[str, ...]) -> "queue.Queue[Any]":
-        """A queue that gets every message of these types from the autopilot addressed to us
-        (or broadcast): the mission protocol's answers, for a transfer on another thread."""
+        """A queue that gets every message of these types from the autopilot addressed to our
+        system and component (or broadcast): the mission protocol's answers, for a transfer on
+        another thread."""
         q: queue.Queue = queue.Queue(maxsize=1000)
         with self._lock:
             self._subscribers.append((frozenset(kinds), q))
@@ -193,7 +194,11 @@ class Telemetry:
             if handler is not None:
                 handler(s, msg, now)
             subscribers = [q for kinds, q in self._subscribers if kind in kinds]
-        if subscribers and getattr(msg, "target_system", 0) in (0, self.system_id):
+        # Addressed to us, not to a ground station sharing our system id (Mission Planner's 255).
+        addressed = getattr(msg, "target_system", 0) in (0, self.system_id) and getattr(
+            msg, "target_component", 0
+        ) in (0, self.component_id)
+        if subscribers and addressed:
             for q in subscribers:
                 with contextlib.suppress(queue.Full):  # a reader that stopped reading loses them
                     q.put_nowait(msg)
