@@ -10,7 +10,7 @@
    a table, `summary.json`, and top-down maps of the routes driven.
 
 Every stage is skipped when its output exists (`--retrain` trains again), so a stopped run goes
-on where it stopped. The default sizes take about half an hour on two quiet CPU cores (README) and
+on where it stopped. The default sizes take about 12 minutes on two quiet CPU cores (the README's table) and
 are a smoke-scale run, not a result: `lerobot-cil reproduce` is the experiment.
 """
 
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
         parser,
         "--video",
         "store the cameras as AV1 video (about 7x smaller) instead of PNG frames, which lerobot-train "
-        "read 1.4-2.7x faster on two CPU cores (README)",
+        "read 1.4-2.7x faster on two CPU cores (docs/performance.md)",
     )
     add_bool_flag(parser, "--retrain", "train and evaluate again even if outputs exist")
     add_bool_flag(

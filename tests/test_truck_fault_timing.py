@@ -1,4 +1,4 @@
-"""The fault-timing script runs and reports every fault it is asked for (figures: hardware/README.md;
+"""The fault-timing script runs and reports every fault it is asked for (figures: docs/truck.md;
 no timing is asserted here: a benchmark prints, it does not pass or fail)."""
 
 from lerobot_cil.truck import fault_timing

@@ -463,7 +463,7 @@ def test_a_receiver_failsafe_reported_by_the_autopilot_makes_safe(rover, failsaf
     with driving(robot):
         assert wait_until(lambda: rover.overridden() == [1, 3], 1.0)
         if failsafe == "throttle copy below FS_THR_VALUE":
-            rover.set_radio(4, 900)  # the receiver's failsafe positions (hardware/README.md)
+            rover.set_radio(4, 900)  # the receiver's failsafe positions (docs/truck.md)
         elif failsafe == "no pulses on a switch channel":
             rover.set_radio(5, 0)
         else:

@@ -146,7 +146,7 @@ def measure(backend: str, checkpoint: Path, options: argparse.Namespace) -> dict
     flags = []
     if backend == "onnxruntime":
         flags = ["--policy.inference_backend=onnxruntime"]
-        env["OMP_NUM_THREADS"] = "1"  # the deployment setting (README, "Deploy with ONNX")
+        env["OMP_NUM_THREADS"] = "1"  # the deployment setting (docs/deployment.md)
     with (
         FakeRover(
             radio=radio, radio_script=hands_off, heartbeat_s=0.2, params={"RC_OVERRIDE_TIME": 60}

@@ -32,7 +32,7 @@ def default_cameras() -> dict[str, CameraConfig]:
 
 @dataclass
 class TraxxasChannels:
-    """1-based RC channels. See hardware/ardupilot/rover.param and hardware/README.md.
+    """1-based RC channels. See hardware/ardupilot/rover.param and docs/truck.md.
 
     The transmitter mixes each stick onto two channels: the one ArduPilot drives from
     (`steering`/`throttle`, RCMAP_ROLL/RCMAP_THROTTLE), which the companion overrides, and a copy
@@ -119,7 +119,7 @@ class TraxxasRobotConfig(RobotConfig):
     connect_timeout_s: float = 10.0
     telemetry_rate_hz: float = 25.0  # requested RC_CHANNELS / SERVO_OUTPUT_RAW / VFR_HUD rate
     # The MAVLink I/O thread's scheduling: "realtime" (SCHED_RR, falling back to "high"), "high"
-    # (nice -10) or "normal". Raising it needs permission: hardware/README.md, "Companion computer".
+    # (nice -10) or "normal". Raising it needs permission: docs/truck.md, "Companion computer".
     io_priority: Literal["realtime", "high", "normal"] = "realtime"
 
     # The ArduPilot Rover mode the companion drives in (None: any mode but HOLD). connect() never
@@ -160,7 +160,7 @@ class TraxxasRobotConfig(RobotConfig):
 
     # Where `command.pos` comes from: "driver", the transmitter's command switch; "mission", the
     # route of the autopilot's mission (planned in Mission Planner / QGroundControl) from the GPS
-    # position and heading (truck/mission.py; hardware/README.md, "Driving a mission"). The
+    # position and heading (truck/mission.py; docs/truck.md, "Driving a mission"). The
     # driver's switches override the mission while they are away from where they were at connect.
     command_source: Literal["driver", "mission"] = "driver"
     route: RouteSettings = field(default_factory=RouteSettings)

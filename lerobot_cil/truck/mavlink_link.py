@@ -491,7 +491,7 @@ class MavlinkLink:
                 "the MAVLink I/O thread runs at normal priority (%s): under CPU load the override "
                 "stream and the safe state may come late. Allow it, e.g. in "
                 "/etc/security/limits.d/lerobot-cil.conf: '@dialout - rtprio %d' and '@dialout - nice %d' "
-                "(hardware/README.md, 'Companion computer'), or pass --robot.io_priority=normal",
+                "(docs/truck.md, 'Companion computer'), or pass --robot.io_priority=normal",
                 e.strerror,
                 RT_PRIORITY,
                 HIGH_NICE,

@@ -479,7 +479,7 @@ def _link_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict[str,
             if peers
             else "only the companion uses system id " + str(cfg.system_id),
             "a ground station on the companion's system id keeps ArduPilot's GCS failsafe quiet after the "
-            "companion died: give one of them another id (hardware/README.md, 'Ground stations')"
+            "companion died: give one of them another id (docs/truck.md, 'Ground stations')"
             if peers
             else "",
         )
@@ -535,7 +535,7 @@ def _priority_check(cfg: TraxxasRobotConfig, link: MavlinkLink) -> Check:
     ok = got == cfg.io_priority or (cfg.io_priority == "realtime" and got == "high")
     fix = (
         "allow it for this user: '@dialout - rtprio 10' and '@dialout - nice -10' in "
-        "/etc/security/limits.d/lerobot-cil.conf, then log in again (hardware/README.md)"
+        "/etc/security/limits.d/lerobot-cil.conf, then log in again (docs/truck.md)"
     )
     return Check(
         "I/O thread priority",
@@ -607,7 +607,7 @@ def _transmitter_off_check(link: MavlinkLink, cfg: TraxxasRobotConfig, params: d
         f"pulses'; with an SBUS / FPort receiver also set RC_OPTIONS bit 2 (+4), or ArduPilot drops "
         f"its failsafe frames and reports the last sticks; a CRSF/ELRS receiver flags nothing (bit 2 "
         f"changes nothing): it must keep sending frames with those set positions, one that stops "
-        f"sending shows nothing while the companion overrides (hardware/README.md, 'Transmitter')"
+        f"sending shows nothing while the companion overrides (docs/truck.md, 'Transmitter')"
     )
     return Check("transmitter off shows", lost, detail, "" if lost else fix)
 
@@ -644,7 +644,7 @@ def run_checks(
                     False,
                     "not checked (off by default): nothing shows yet that a transmitter loss reaches the companion",
                     "with the truck on blocks, run `lerobot-cil truck-check ... --transmitter_off_check=true` "
-                    "and switch the transmitter off when asked (hardware/README.md, 'Transmitter')",
+                    "and switch the transmitter off when asked (docs/truck.md, 'Transmitter')",
                     advisory=True,
                 )
             )

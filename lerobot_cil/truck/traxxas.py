@@ -107,7 +107,7 @@ RC_OPTIONS_REFUSED = {
     0: "Ignore RC Receiver (the transmitter could neither take over nor stop the truck)",
     1: "Ignore MAVLink Overrides (every command from the companion would be dropped)",
 }
-RC_OPTIONS_IGNORE_RECEIVER_FAILSAFE = 2  # bit 2: frames flagged failsafe are used (hardware/README.md)
+RC_OPTIONS_IGNORE_RECEIVER_FAILSAFE = 2  # bit 2: frames flagged failsafe are used (docs/truck.md)
 # ArduPilot's radio calibration of an RC input channel (RCn_*), read for the overridden ones.
 CALIBRATION_PARAMS = ("MIN", "TRIM", "MAX", "DZ", "REVERSED")
 RANGE_TOLERANCE_US = 20  # robot low/high vs RCn_MIN/MAX: beyond this the scaling differs visibly
@@ -378,7 +378,7 @@ class TraxxasRobot(Robot):
 
     @property
     def is_calibrated(self) -> bool:
-        return True  # PWM calibration lives in the config (hardware/README.md: "Calibration")
+        return True  # PWM calibration lives in the config (docs/truck.md: "2. Calibrate")
 
     def calibrate(self) -> None:
         pass
@@ -484,7 +484,7 @@ class TraxxasRobot(Robot):
             raise TruckSetupError(
                 "ArduPilot's radio calibration and the robot's PWM settings disagree: "
                 + "; ".join(problems)
-                + " (hardware/README.md, 'Calibration')"
+                + " (docs/truck.md, '2. Calibrate')"
             )
         self._check_mode_switch(link, params)
         return params
