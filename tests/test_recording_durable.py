@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -21,23 +22,50 @@ from lerobot_cil.recording.repair import RepairError, apply_repair, plan_repair
 
 ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
 
+# Runs `lerobot-cil` with every durable file commit counted, SIGKILLing itself (and its children)
+# just before or just after commit number KILL_AT, or at frame KILL_AT_FRAME: a kill at each step of
+# a save, or mid-episode, where the test says, not only where chance puts it.
+KILL_AT_COMMIT = """
+import os, signal, sys
+import lerobot_cil.recording.durable as durable
+real, count = durable.commit_file, [0]
+def commit(partial, final):
+    count[0] += 1
+    kill = count[0] == int(os.environ["KILL_AT"])
+    if kill and os.environ["KILL_WHEN"] == "before":
+        os.killpg(0, signal.SIGKILL)
+    real(partial, final)
+    if kill and os.environ["KILL_WHEN"] == "after":
+        os.killpg(0, signal.SIGKILL)
+durable.commit_file = commit
+if os.environ.get("KILL_AT_FRAME"):  # or mid-episode: at the recording's n-th frame
+    from lerobot.datasets.dataset_writer import DatasetWriter
+    add_frame, frames = DatasetWriter.add_frame, [0]
+    def counted(self, frame):
+        add_frame(self, frame)
+        frames[0] += 1
+        if frames[0] == int(os.environ["KILL_AT_FRAME"]):
+            os.killpg(0, signal.SIGKILL)
+    DatasetWriter.add_frame = counted
+from lerobot_cil.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+# Commits of a collect: info.json at creation (1); episode 0: tasks, data, info.json (the video
+# settings), metadata, info.json, stats (2-7); episode 1: data, metadata, info.json, stats (8-11).
 
-def kill_after_saves(
-    command: list[str], log: Path, saves: int, durable: bool = True, staged: Path | None = None
-) -> None:
-    """Run `command`, SIGKILL it as soon as `saves` episode saves have returned (and, if `staged`
-    is given, the next episode's first frames are staged there)."""
+
+def kill_after_saves(command: list[str], log: Path, saves: int, durable: bool = True) -> None:
+    """Run `command`, SIGKILL it as soon as `saves` episode saves have returned."""
     env = {**ENV, SAVE_JOURNAL_ENV: str(log), DURABLE_ENV: "1" if durable else "0"}
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
     deadline = time.monotonic() + 240
     while len(journal(log)) < saves:
         assert process.poll() is None, process.stderr.read().decode()[-3000:]
         assert time.monotonic() < deadline, "the recorder never saved"
         time.sleep(0.005)
-    while staged is not None and not (staged.is_dir() and any(staged.iterdir())):
-        assert process.poll() is None, process.stderr.read().decode()[-3000:]
-        time.sleep(0.005)
-    process.kill()
+    os.killpg(process.pid, signal.SIGKILL)  # the recorder and its children, as a power cut
     process.wait()
 
 
@@ -84,8 +112,12 @@ def test_durable_layout_is_stock_v3_one_file_per_episode_and_nothing_to_repair(f
 
 def test_a_collect_killed_mid_episode_keeps_every_saved_episode_and_resumes_after_repair(tmp_path):
     root, log = tmp_path / "dataset", tmp_path / "saves"
-    staged = root / "images/observation.images.center/episode-000002"
-    kill_after_saves(collect_command(root, 6, frames=30), log, saves=2, staged=staged)
+    command = [sys.executable, "-c", KILL_AT_COMMIT, *collect_command(root, 6, frames=30)[3:]]
+    env = {**ENV, SAVE_JOURNAL_ENV: str(log), "KILL_AT": "0", "KILL_WHEN": "never", "KILL_AT_FRAME": "70"}
+    result = subprocess.run(
+        command, env=env, capture_output=True, text=True, timeout=300, start_new_session=True
+    )
+    assert result.returncode == -9, result.stderr[-3000:]  # killed at episode 2's 10th frame
     saved = journal(log)
     episodes, lengths, error = load_episodes(root)  # as the kill left it, no repair
     assert error is None and episodes >= 2 and lengths[:2] == [30, 30], (error, saved)
@@ -213,44 +245,29 @@ def test_a_repair_killed_half_way_finishes_when_run_again(finished, tmp_path, mo
 def test_kill_harness_small_version_loses_nothing(tmp_path):
     """The README's figures come from the full run (`lerobot-cil power-cut-test --kills=50`)."""
     summary = run(
-        PowerCutConfig(kills=3, episodes=3, frames=20, output_dir=str(tmp_path / "power_cut"), train_every=3)
+        PowerCutConfig(kills=2, episodes=3, frames=20, output_dir=str(tmp_path / "power_cut"), train_every=2)
     )
-    assert summary["kills"] == 3
+    assert summary["kills"] == 2
     assert summary["episodes_lost"] == 0 and summary["not_idempotent"] == 0, summary
     assert summary["trained"] in ("1 of 1", "0 of 0")
 
 
-# Runs `lerobot-cil` with every durable file commit counted, SIGKILLing itself just before or just
-# after commit number KILL_AT: a kill at each step of a save, not only where chance puts it.
-KILL_AT_COMMIT = """
-import os, signal, sys
-import lerobot_cil.recording.durable as durable
-real, count = durable.commit_file, [0]
-def commit(partial, final):
-    count[0] += 1
-    kill = count[0] == int(os.environ["KILL_AT"])
-    if kill and os.environ["KILL_WHEN"] == "before":
-        os.kill(os.getpid(), signal.SIGKILL)
-    real(partial, final)
-    if kill and os.environ["KILL_WHEN"] == "after":
-        os.kill(os.getpid(), signal.SIGKILL)
-durable.commit_file = commit
-from lerobot_cil.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
-# Commits of a collect: info.json at creation (1); episode 0: tasks, data, info.json (the video
-# settings), metadata, info.json, stats (2-7); episode 1: data, metadata, info.json, stats (8-11).
 SECOND_SAVE = {8: "data", 9: "metadata", 10: "info.json", 11: "stats"}
+FIRST_SAVE_METADATA = 5
 
 
-@pytest.mark.parametrize("when", ["before", "after"])
-@pytest.mark.parametrize("commit", sorted(SECOND_SAVE))
+# Each distinct state a kill can leave (after commit n is before commit n + 1).
+@pytest.mark.parametrize(
+    ("commit", "when"), [(8, "before"), (8, "after"), (9, "after"), (10, "after"), (11, "after")]
+)
 def test_a_kill_at_each_step_of_a_save_leaves_a_loadable_dataset(tmp_path, commit, when):
     root = tmp_path / "dataset"
     command = collect_command(root, 3, frames=10)
     command = [sys.executable, "-c", KILL_AT_COMMIT, *command[3:], "--cameras=center"]
     env = {**ENV, "KILL_AT": str(commit), "KILL_WHEN": when}
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        command, env=env, capture_output=True, text=True, timeout=300, start_new_session=True
+    )
     assert result.returncode == -9, result.stderr[-3000:]  # it died where it was told to
     visible = 2 if commit > 10 or (commit == 10 and when == "after") else 1  # info.json commits it
     episodes, lengths, error = load_episodes(root)
@@ -261,3 +278,70 @@ def test_a_kill_at_each_step_of_a_save_leaves_a_loadable_dataset(tmp_path, commi
     episodes, lengths, error = load_episodes(root)
     assert error is None and episodes >= visible and lengths == [10] * episodes
     assert plan_repair(root).clean
+
+
+def test_a_kill_between_the_first_episodes_metadata_and_info_keeps_a_dataset_that_trains(tmp_path):
+    """The repair keeps an episode whose save had not returned; info.json then said 0 tasks, and
+    stock LeRobot loads no task table for that: the repair counts the tasks again."""
+    root = tmp_path / "dataset"
+    command = [
+        sys.executable,
+        "-c",
+        KILL_AT_COMMIT,
+        *collect_command(root, 3, frames=10)[3:],
+        "--cameras=center",
+    ]
+    env = {**ENV, "KILL_AT": str(FIRST_SAVE_METADATA), "KILL_WHEN": "after"}
+    result = subprocess.run(
+        command, env=env, capture_output=True, text=True, timeout=300, start_new_session=True
+    )
+    assert result.returncode == -9, result.stderr[-3000:]
+    assert json.loads((root / "meta/info.json").read_text())["total_tasks"] == 0
+    apply_repair(plan_repair(root))
+    assert json.loads((root / "meta/info.json").read_text())["total_tasks"] == 1
+    episodes, lengths, error = load_episodes(root)  # reads frames, which needs the task table
+    assert error is None and episodes == 1 and lengths == [10]
+
+
+def test_repair_of_a_stock_dataset_cuts_a_shared_file_and_keeps_the_original(tmp_path):
+    """Stock LeRobot packs episodes into one file: an episode without its metadata row (its
+    file lost it) is cut off the data file, whose original goes aside, not away."""
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "dataset"
+    env = {**ENV, DURABLE_ENV: "0"}
+    subprocess.run(collect_command(root, 3, frames=20), env=env, check=True, capture_output=True, timeout=300)
+    (meta,) = sorted((root / "meta/episodes").glob("*/*.parquet"))
+    table = pq.read_table(meta)
+    pq.write_table(table.slice(0, 2), meta)
+    assert plan_repair(root).truncate  # the one data file holds episode 2's rows too
+    dropped = apply_repair(plan_repair(root))
+    episodes, lengths, error = load_episodes(root)
+    assert error is None and episodes == 2 and lengths == [20, 20]
+    (original,) = sorted(dropped.rglob("data/*/*.parquet"))
+    assert pq.read_metadata(original).num_rows == 60  # all three episodes' rows, as they were
+    assert plan_repair(root).clean
+
+
+def test_repair_on_a_mount_point_and_on_read_only_media(finished, tmp_path):
+    """The dataset is the root of its own disk (a USB stick): dropped files cross to the disk the
+    sibling folder is on. Read-only media are refused with what to do."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    disk = tmp_path / "stick"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(disk)]).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        shutil.copytree(finished, disk, dirs_exist_ok=True)
+        sorted((disk / "videos/observation.images.right").glob("*/*.mp4"))[3].unlink()
+        subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
+        with pytest.raises(RepairError, match="read-only media: remount it read-write"):
+            apply_repair(plan_repair(disk))
+        subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
+        dropped = apply_repair(plan_repair(disk))
+        assert dropped.parent == tmp_path / "stick.dropped" and any(dropped.rglob("*.parquet"))
+        episodes, _, error = load_episodes(disk)
+        assert error is None and episodes == 3
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)

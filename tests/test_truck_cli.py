@@ -400,7 +400,15 @@ def record_command(
 
 def start_recording(command: list[str], journal_path: Path) -> subprocess.Popen:
     env = {**ENV, SAVE_JOURNAL_ENV: str(journal_path)}
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+
+
+def power_cut(proc: subprocess.Popen) -> None:
+    """SIGKILL the recorder and its children (LeRobot's encoders), as a power cut does."""
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
 
 
 def wait_for_saves(proc: subprocess.Popen, journal_path: Path, saves: int, staged: Path) -> None:
@@ -422,8 +430,7 @@ def test_lerobot_record_killed_keeps_its_saved_episodes_and_resumes_after_repair
     try:
         wait_for_saves(proc, saves, 1, root / "images/observation.images.center/episode-000001")
     finally:
-        proc.kill()  # the power goes, mid-episode
-        proc.wait()
+        power_cut(proc)  # mid-episode
     episodes, lengths, error = load_episodes(root)  # as the power cut left it
     assert error is None and episodes == 1 and lengths == [journal(saves)[0][1]]
 
@@ -484,8 +491,7 @@ def test_a_full_or_read_only_disk_stops_recording_with_the_truck_safe(truck, sma
         output = proc.communicate(timeout=120)[0]
     finally:
         if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+            power_cut(proc)
     assert proc.returncode != 0, output[-3000:]
     reason = "No space left on device" if fault == "disk_full" else "Read-only file system"
     assert "could not save episode 1" in output and reason in output, output[-4000:]

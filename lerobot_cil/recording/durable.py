@@ -118,18 +118,19 @@ def _parquet_module_with(writer_class: type) -> types.ModuleType:
     return module
 
 
-def storage_problem(root: Path, exc: BaseException) -> str | None:
-    """Why the storage under `root` cannot take a save (None if it can, as far as it tells)."""
+def storage_problem(root: Path, exc: BaseException) -> int | None:
+    """The errno of why the storage under `root` cannot take a save (None if it can, as far as
+    it tells)."""
     if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO):
-        return exc.strerror or str(exc)
+        return exc.errno
     try:
         fs = os.statvfs(root)
     except OSError as stat_error:
-        return f"the dataset's folder is gone ({stat_error.strerror})"
+        return stat_error.errno  # the dataset's folder is gone (media pulled out)
     if fs.f_flag & os.ST_RDONLY:
-        return os.strerror(errno.EROFS)
+        return errno.EROFS
     if fs.f_bavail * fs.f_frsize < 1 << 20:
-        return os.strerror(errno.ENOSPC)
+        return errno.ENOSPC
     return None
 
 
@@ -206,19 +207,24 @@ def install() -> None:
     save_episode = Writer.save_episode
 
     @functools.wraps(save_episode)
-    def durable_save_episode(self: Any, *args: Any, **kwargs: Any) -> None:
+    def durable_save_episode(
+        self: Any, episode_data: dict | None = None, parallel_encoding: bool = True
+    ) -> None:
         saved, started = self._meta.total_episodes, time.perf_counter()
         try:
-            save_episode(self, *args, **kwargs)
+            # Cameras encoded one after another, never in a process pool: a pool's workers outlive
+            # a killed recorder (blocked for good, ~570 MB each), and on 2 cores the pool measured
+            # 3-4x slower per save than encoding in-process.
+            save_episode(self, episode_data, parallel_encoding=False)
         except Exception as exc:
             # A full or read-only disk shows up in many guises (a truncated PNG the image writer
             # could only log, an encoder error): ask the storage itself.
-            reason = storage_problem(Path(self._root), exc)
-            if reason is None:
+            code = storage_problem(Path(self._root), exc)
+            if code is None:
                 raise
             raise RecordingStorageError(
-                errno.EIO,
-                f"could not save episode {saved} to {self._root}: {reason}. "
+                code,
+                f"could not save episode {saved} to {self._root}: {os.strerror(code)}. "
                 f"The {saved} episode(s) saved before are intact. Free space or remount the media "
                 f"read-write, then `{REPAIR_HINT.format(root=self._root)}` before --resume=true",
             ) from exc

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -236,13 +237,17 @@ def run_trial(recorder: Recorder, trial_dir: Path, kill_at_s: float | None, trai
     root, log = trial_dir / "dataset", trial_dir / "saves.journal"
     env = {**recorder.env, SAVE_JOURNAL_ENV: str(log)}
     with open(trial_dir / "recorder.log", "w") as out:
-        process = subprocess.Popen(recorder.command(root), stdout=out, stderr=subprocess.STDOUT, env=env)
+        # A session of its own, so that the kill takes the recorder's children with it, as a
+        # power cut does (a SIGKILL of the parent alone would leave them running).
+        process = subprocess.Popen(
+            recorder.command(root), stdout=out, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
         created = wait_for_dataset(process, root)
         try:
             process.wait(timeout=kill_at_s if kill_at_s is not None else 900)
             finished = True
         except subprocess.TimeoutExpired:
-            process.kill()  # SIGKILL: nothing of the recorder runs after this
+            os.killpg(process.pid, signal.SIGKILL)  # nothing of the recorder runs after this
             process.wait()
             finished = False
     recording_s = time.monotonic() - created if created is not None else 0.0

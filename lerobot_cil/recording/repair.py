@@ -12,7 +12,10 @@ rename, so a repair that is itself killed just re-runs; a repaired dataset needs
 
 from __future__ import annotations
 
+import errno
 import json
+import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -76,7 +79,8 @@ def _rel(root: Path, path: Path) -> str:
 
 
 def _short(exc: Exception) -> str:
-    return f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:160]
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text if len(text) <= 240 else text[:240] + '...'}"
 
 
 def _read_parquet(path: Path, columns: list[str] | None = None) -> Any:
@@ -118,9 +122,10 @@ def plan_repair(root: str | Path) -> RepairPlan:
             f"{root / INFO_PATH} is missing or unreadable ({_short(exc)}): not a LeRobot dataset"
         ) from exc
     meta_files = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
+    tasks = 0
     try:
         if meta_files:  # tasks.parquet is written with the first saved episode
-            _read_parquet(root / TASKS_PATH)
+            tasks = _read_parquet(root / TASKS_PATH).num_rows
     except Exception as exc:
         raise RepairError(
             f"{root / TASKS_PATH} is unreadable ({_short(exc)}): the task names are lost"
@@ -241,8 +246,14 @@ def plan_repair(root: str | Path) -> RepairPlan:
     if (root / "videos").is_dir():
         quarantine += sorted(p for p in (root / "videos").rglob("*.mp4") if p not in used_videos)
 
+    # total_tasks too: a kill inside the first save leaves info.json at 0 tasks, and LeRobot then
+    # loads no task table at all.
     new_info = dict(
-        info, total_episodes=kept, total_frames=frames, splits={"train": f"0:{kept}"} if kept else {}
+        info,
+        total_episodes=kept,
+        total_frames=frames,
+        total_tasks=tasks if kept else info.get("total_tasks", 0),
+        splits={"train": f"0:{kept}"} if kept else {},
     )
     info_changed = new_info != info
     stats = None
@@ -285,22 +296,54 @@ def _aggregate_stats(rows: list[dict]) -> dict:
     return serialize_dict(aggregate_stats(per_episode))
 
 
-def apply_repair(plan: RepairPlan) -> Path | None:
+def default_dropped_dir(root: Path) -> Path:
+    """Where dropped files go: beside the dataset, so that a push to the hub never takes them."""
+    return root.with_name(f"{root.name}.dropped")
+
+
+def _move(path: Path, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.replace(target)
+    except OSError as exc:
+        if exc.errno != errno.EXDEV:
+            raise
+        # Another disk (the dataset is a mount point): copy, then remove; a kill in between
+        # leaves the file in place and a re-run copies it again.
+        if path.is_dir():
+            shutil.copytree(path, target, dirs_exist_ok=True)
+            shutil.rmtree(path)
+        else:
+            shutil.copy2(path, target)
+            path.unlink()
+
+
+def apply_repair(plan: RepairPlan, dropped_to: Path | None = None) -> Path | None:
     """Carry out `plan`; returns where the dropped files went (None if none). Kill-safe: each step
-    is a rename, and a re-run plans what is left."""
+    is a rename, and a re-run plans what is left. Nothing is deleted: dropped files, and the
+    original of a file that is cut, go to `dropped_to` (default: `<root>.dropped`), in a folder
+    named by the time."""
+    root = plan.root
     if plan.kept == 0:
         raise RepairError(
-            f"no episode of {plan.root} is complete ({plan.first_problem or 'no metadata'}): nothing to keep. "
+            f"no episode of {root} is complete ({plan.first_problem or 'no metadata'}): nothing to keep. "
             "The files are left as they are"
         )
-    root = plan.root
-    dropped = root.with_name(f"{root.name}.dropped") / time.strftime("%Y%m%d-%H%M%S")
+    if os.statvfs(root).f_flag & os.ST_RDONLY:
+        raise RepairError(f"{root} is on read-only media: remount it read-write, then repair")
+    dropped = (dropped_to or default_dropped_dir(root)) / time.strftime("%Y%m%d-%H%M%S")
+    if plan.quarantine or plan.truncate:
+        try:
+            dropped.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RepairError(
+                f"cannot create {dropped} for the files the repair drops ({exc.strerror}): "
+                "pass --dropped_to=DIR, a folder you can write"
+            ) from exc
 
     def move_aside(paths: list[Path]) -> None:
         for path in paths:
-            target = dropped / path.relative_to(root)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            path.replace(target)
+            _move(path, dropped / path.relative_to(root))
 
     # Leftovers first (no reader sees them, and a new .partial must not meet an old one); files
     # past the prefix last, once info.json no longer counts their episodes.
@@ -312,15 +355,20 @@ def apply_repair(plan: RepairPlan) -> Path | None:
     for path, rows in plan.truncate.items():
         import pyarrow.parquet as pq
 
+        original = dropped / path.relative_to(root)
+        if not original.exists():  # a re-run after a kill here must not copy the cut one
+            original.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, original)
         table = _read_parquet(path).slice(0, rows)
         pq.write_table(table, partial_path(path), compression="snappy")
         commit_file(partial_path(path), path)
     move_aside(plan.past_prefix)
-    return dropped if plan.quarantine else None
+    return dropped if plan.quarantine or plan.truncate else None
 
 
 @dataclass
 class DatasetRoot:
+    # The dataset's folder (the one holding meta/, data/, videos/).
     root: str = ""
 
 
@@ -331,6 +379,8 @@ class RepairDatasetConfig:
     dataset: DatasetRoot = field(default_factory=DatasetRoot)
     # Say what would be kept and dropped, change nothing.
     dry_run: bool = False
+    # Where dropped files go (default: beside the dataset, <root>.dropped).
+    dropped_to: str = ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -352,23 +402,31 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{root}: {plan.summary()}")
     if plan.clean:
         return 0
+    if plan.kept == 0:
+        print(
+            f"repair-dataset: no episode of {root} is complete ({plan.first_problem or 'no metadata'}): "
+            "nothing to keep, so nothing is changed" + (" (dry run)" if cfg.dry_run else ""),
+            file=sys.stderr,
+        )
+        return 1
+    dropped_to = Path(cfg.dropped_to) if cfg.dropped_to else default_dropped_dir(root)
     for path, rows in plan.truncate.items():
-        print(f"  cut {_rel(root, path)} to its first {rows} rows")
+        print(f"  cut {_rel(root, path)} to its first {rows} rows (the original kept in {dropped_to})")
     for path in plan.quarantine:
-        print(f"  move aside {_rel(root, path)}")
+        print(f"  move {_rel(root, path)} to {dropped_to}")
     if plan.info_changed:
         print(f"  info.json: {plan.info['total_episodes']} episodes, {plan.info['total_frames']} frames")
     if plan.stats is not None:
         print(f"  stats.json: recomputed from the {plan.kept} complete episodes")
     if cfg.dry_run:
         print("dry run: nothing changed")
-        return 0 if plan.kept else 1
+        return 0
     try:
-        dropped = apply_repair(plan)
+        dropped = apply_repair(plan, dropped_to)
     except RepairError as exc:
         print(f"repair-dataset: {exc}", file=sys.stderr)
         return 1
-    where = f"; dropped files in {dropped}" if dropped else ""
+    where = f"; what it dropped is in {dropped}" if dropped else ""
     print(f"repaired: {plan.kept} episodes, {plan.frames} frames{where}")
     return 0
 
