@@ -425,7 +425,8 @@ def test_the_mission_commands_each_waypoint_the_switch_overrides_and_the_goal_st
         assert drive_until(
             robot, lambda: truck.overridden() == [], {"steering.pos": 0.0, "throttle.pos": 0.1}
         )
-        assert robot.get_observation()["takeover.pos"] == 1.0
+        # The companion no longer drives, and that is the route done, not an intervention.
+        assert robot.get_observation()["takeover.pos"] == 0.0
         assert (
             any(safety.MISSION_GOAL in e for _, e in robot.safety_events)
             or robot.disengaged == safety.MISSION_GOAL
@@ -433,7 +434,7 @@ def test_the_mission_commands_each_waypoint_the_switch_overrides_and_the_goal_st
     finally:
         robot.disconnect()
     assert "the driver's switch overrides the mission" in caplog.text
-    assert "mission goal reached" in caplog.text
+    assert "mission goal reached: the companion stops driving, the transmitter drives\n" in caplog.text
 
 
 def test_gps_loss_a_poor_fix_and_a_changed_mission_fall_back_to_the_driver(truck, caplog):

@@ -40,7 +40,9 @@ logger = logging.getLogger(__name__)
 MAV_MISSION_TYPE_MISSION = 0
 MAV_MISSION_ACCEPTED = 0
 MAV_MISSION_DENIED = 14  # ArduPilot's answer while a ground station uploads a mission
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+MAV_FRAME_GLOBAL_RELATIVE_ALT = (
+    3  # what Mission Planner and QGroundControl write (6, its _INT twin, is deprecated)
+)
 GLOBAL_FRAMES = {0, 3, 5, 6, 10, 11}  # x/y are latitude/longitude (degE7 in the *_INT frames)
 MAV_CMD_NAV_WAYPOINT = 16
 # "Curve through here" in ArduPilot: on a route, a shape point of a bend that asks no decision.
@@ -128,7 +130,7 @@ def mission_from_waypoints(
         MissionItem(
             k,
             MAV_CMD_NAV_SPLINE_WAYPOINT if k - 1 in shape else MAV_CMD_NAV_WAYPOINT,
-            MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            MAV_FRAME_GLOBAL_RELATIVE_ALT,
             lat,
             lon,
             0.0,
@@ -393,6 +395,8 @@ class RouteSettings:
                 raise ValueError(f"route.{name} must be > 0, got {getattr(self, name)}")
         if self.command_after_m < 0:
             raise ValueError(f"route.command_after_m must be >= 0, got {self.command_after_m}")
+        if not 0 <= self.min_fix_type <= 8:  # GPS_FIX_TYPE: 0 (no GPS) .. 8 (PPP)
+            raise ValueError(f"route.min_fix_type must be a GPS fix type, 0..8, got {self.min_fix_type}")
         if not 0 <= self.straight_max_deg < self.turn_min_deg <= 180:
             raise ValueError(
                 f"route thresholds need 0 <= straight_max_deg < turn_min_deg <= 180, got "

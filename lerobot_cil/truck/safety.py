@@ -240,7 +240,10 @@ class Engagement:
                     self.takeovers += 1
                     stop = f"{TAKEOVER} #{self.takeovers}"
                     self.latched = stop
-                logger.warning("%s: the companion stops driving, %s", stop, self.how_to_reengage())
+                # The goal is the route's end, not a stop to hand back from: the driver has the
+                # truck until the robot reconnects (with a mission to drive).
+                then = "the transmitter drives" if stop == MISSION_GOAL else self.how_to_reengage()
+                logger.warning("%s: the companion stops driving, %s", stop, then)
             elif self.latched is not None and switch_up is not None:
                 # The switch put down while the stop lasts (in HOLD, disarmed) counts if it is
                 # still down when the stop ends: the flip up after that hands back.

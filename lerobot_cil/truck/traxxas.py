@@ -939,8 +939,10 @@ class TraxxasRobot(Robot):
             hands_off = self._engagement.reason is not None
             obs[NOISE_COLUMN] = 0.0 if hands_off else float(self._noise_value)  # noise the truck gets
             # A disarmed truck is driven by nobody: no intervention, and its sticks (the arming
-            # gesture) no correction to learn from.
-            obs[TAKEOVER_COLUMN] = 1.0 if hands_off and not self._disarm_frame else 0.0
+            # gesture) no correction to learn from. A mission's goal reached is no intervention
+            # either: the route is done.
+            at_goal = self._engagement.reason == safety.MISSION_GOAL
+            obs[TAKEOVER_COLUMN] = 1.0 if hands_off and not self._disarm_frame and not at_goal else 0.0
             obs[HEADING_COLUMN] = self._heading(state, now)
         if self.config.record_sticks:
             obs.update(zip(STICK_COLUMNS, self._sticks(state, now), strict=True))
