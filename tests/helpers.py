@@ -1,5 +1,10 @@
 """Building policies the way lerobot-train does: make_policy + make_pre_post_processors."""
 
+import os
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -47,3 +52,20 @@ def fit(policy, pre, frames: dict[str, torch.Tensor], steps: int, batch_size: in
         optimizer.step()
     policy.eval()
     return policy
+
+
+@contextmanager
+def tmpfs(path: Path, size: str = "64m") -> Iterator[Path]:
+    """A small disk of its own at `path` (a tmpfs; root only, else the test is skipped): to fill
+    up, remount read-only, or stand in for a USB stick."""
+    import pytest
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    path.mkdir(parents=True, exist_ok=True)
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)]).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)

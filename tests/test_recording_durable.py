@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import tmpfs
 
 from lerobot_cil.recording.durable import DURABLE_ENV, SAVE_JOURNAL_ENV, DatasetNeedsRepair, install
 from lerobot_cil.recording.power_cut import PowerCutConfig, collect_command, journal, load_episodes, run
@@ -326,13 +327,7 @@ def test_repair_of_a_stock_dataset_cuts_a_shared_file_and_keeps_the_original(tmp
 def test_repair_on_a_mount_point_and_on_read_only_media(finished, tmp_path):
     """The dataset is the root of its own disk (a USB stick): dropped files cross to the disk the
     sibling folder is on. Read-only media are refused with what to do."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    disk = tmp_path / "stick"
-    disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(disk)]).returncode:
-        pytest.skip("cannot mount a tmpfs here")
-    try:
+    with tmpfs(tmp_path / "stick") as disk:
         shutil.copytree(finished, disk, dirs_exist_ok=True)
         sorted((disk / "videos/observation.images.right").glob("*/*.mp4"))[3].unlink()
         subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
@@ -343,5 +338,3 @@ def test_repair_on_a_mount_point_and_on_read_only_media(finished, tmp_path):
         assert dropped.parent == tmp_path / "stick.dropped" and any(dropped.rglob("*.parquet"))
         episodes, _, error = load_episodes(disk)
         assert error is None and episodes == 3
-    finally:
-        subprocess.run(["umount", "-l", str(disk)], check=False)

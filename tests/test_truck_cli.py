@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,8 @@ import pytest
 pytest.importorskip(
     "zmq", reason="pyzmq (LeRobot's zmq cameras) is a dependency of lerobot_policy_cil: pip install -e ."
 )
+
+from helpers import tmpfs
 
 from lerobot_cil.contract import CAMERA_NAMES
 from lerobot_cil.drive_report import report
@@ -109,23 +112,11 @@ def recorded(truck, tmp_path_factory):
     cli(
         "lerobot-record",
         "lerobot.scripts.lerobot_record",
-        *robot_args(rover, frames),
+        *record_args(rover, frames, root, 1, repo_id="local/truck_drive"),
         "--robot.noise.fraction=0.5",
         "--robot.noise.min_duration_s=0.3",
         "--robot.noise.max_duration_s=0.8",
         "--robot.noise_seed=1",
-        "--teleop.type=traxxas_rc",
-        f"--teleop.mavlink_url=udpout:127.0.0.1:{rover.port}",
-        "--dataset.repo_id=local/truck_drive",
-        f"--dataset.root={root}",
-        "--dataset.num_episodes=1",
-        "--dataset.episode_time_s=2",
-        "--dataset.reset_time_s=0",
-        "--dataset.fps=15",
-        "--dataset.single_task=drive",
-        "--dataset.push_to_hub=false",
-        "--dataset.streaming_encoding=false",
-        "--play_sounds=false",
     )
     assert wait_until(lambda: rover.overridden() == [], 1.0), "record left the overrides in place"
     return root, rover.received[start:]
@@ -373,14 +364,15 @@ def test_rollout_takeover_frames_become_the_drivers_corrections(truck, recorded,
     np.testing.assert_allclose(action[human], sticks[human], atol=1e-6)
 
 
-def record_command(
-    rover: FakeRover, frames: FrameServer, root: Path, episodes: int, *extra: str
+def record_args(
+    rover: FakeRover, frames: FrameServer, root: Path, episodes: int, repo_id: str = "local/truck_power_cut"
 ) -> list[str]:
-    args = [
+    """`lerobot-record`'s flags for 2 s episodes of the fake truck driven by its transmitter."""
+    return [
         *robot_args(rover, frames),
         "--teleop.type=traxxas_rc",
         f"--teleop.mavlink_url=udpout:127.0.0.1:{rover.port}",
-        "--dataset.repo_id=local/truck_power_cut",
+        f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
         f"--dataset.num_episodes={episodes}",
         "--dataset.episode_time_s=2",
@@ -390,8 +382,13 @@ def record_command(
         "--dataset.push_to_hub=false",
         "--dataset.streaming_encoding=false",
         "--play_sounds=false",
-        *extra,
     ]
+
+
+def record_command(
+    rover: FakeRover, frames: FrameServer, root: Path, episodes: int, *extra: str
+) -> list[str]:
+    args = [*record_args(rover, frames, root, episodes), *extra]
     if PLAIN:
         return [str(BIN / "lerobot-record"), *args]
     main = "import lerobot_cil.truck; from lerobot.scripts.lerobot_record import main; main()"
@@ -455,15 +452,9 @@ def test_lerobot_record_killed_keeps_its_saved_episodes_and_resumes_after_repair
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 64 MB tmpfs of its own, to fill up or remount read-only under a running recording."""
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
-    mount = tmp_path / "disk"
-    mount.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(mount)]).returncode:
-        pytest.skip("cannot mount a tmpfs here")
-    yield mount
-    subprocess.run(["umount", "-l", str(mount)], check=False)
+    """A 64 MB disk of its own, to fill up or remount read-only under a running recording."""
+    with tmpfs(tmp_path / "disk") as disk:
+        yield disk
 
 
 def fill(disk: Path) -> None:
@@ -474,6 +465,15 @@ def fill(disk: Path) -> None:
                 f.flush()
         except OSError as exc:
             assert exc.errno == errno.ENOSPC
+
+
+def remount_read_only(disk: Path) -> None:
+    """Remount `disk` read-only under the running recording: the kernel refuses (busy) while a
+    file is open for writing, as the image writer's PNGs briefly are, so try until it takes."""
+    deadline = time.monotonic() + 10
+    while subprocess.run(["mount", "-o", "remount,ro", str(disk)], capture_output=True).returncode:
+        assert time.monotonic() < deadline, "the disk stayed busy for 10 s"
+        time.sleep(0.01)
 
 
 @pytest.mark.parametrize("fault", ["disk_full", "read_only"])
@@ -487,7 +487,7 @@ def test_a_full_or_read_only_disk_stops_recording_with_the_truck_safe(truck, sma
         if fault == "disk_full":
             fill(small_disk)
         else:
-            subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+            remount_read_only(small_disk)
         output = proc.communicate(timeout=120)[0]
     finally:
         if proc.poll() is None:
