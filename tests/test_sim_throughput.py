@@ -10,9 +10,14 @@ from lerobot_cil.sim import throughput
 def test_timed_adds_up_the_time_of_each_call():
     spent = [0.0]
     call = throughput._timed(lambda: time.sleep(0.02), spent)
+    started = time.perf_counter()
     call()
+    time.sleep(0.05)  # not inside a call: not counted
     call()
-    assert 0.04 <= spent[0] < 0.5
+    wall = time.perf_counter() - started
+    # Bounded by the wall time less the pause between the calls, not by a fixed figure: a loaded
+    # machine (a CI run once stalled this process 2.5 s) must not fail it.
+    assert 0.04 <= spent[0] <= wall - 0.05
 
 
 def test_sim_throughput_reports_rates_and_the_rendering_share(capsys):
