@@ -2,7 +2,12 @@
 
 import logging
 import os
+import tempfile
 from pathlib import Path
+
+# Before LeRobot is imported (it reads this once): no test loads the calibration files of a truck
+# calibrated on this machine, and none writes there.
+os.environ["HF_LEROBOT_CALIBRATION"] = tempfile.mkdtemp(prefix="lerobot-calibration-")
 
 import numpy as np
 import pytest

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import draccus
 from lerobot.robots.config import RobotConfig
 
+from lerobot_cil.truck import calibration
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.mavlink_link import MavlinkLink, check_url
 from lerobot_cil.truck.pwm import is_valid_pulse, switch_position
@@ -687,6 +688,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"truck-check checks a traxxas robot, got --robot.type={cfg.robot.type}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    saved = calibration.robot_calibration_file(cfg.robot)
+    if saved.is_file():  # checked as the robot would drive: with --robot.id's saved calibration
+        try:
+            values = calibration.load(saved, tuple(calibration.ROBOT_FIELDS))
+        except calibration.CalibrationFileError as e:
+            print(f"truck-check: {e}", file=sys.stderr)
+            return 2
+        calibration.apply(cfg.robot, values, calibration.ROBOT_FIELDS, saved, "robot")
+        print(f"PWM calibration from {saved}", flush=True)
     checks = run_checks(
         cfg.robot, cfg.duration_s, cfg.transmitter_off_s if cfg.transmitter_off_check else None
     )

@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 from threading import Lock
 from typing import Any
 
@@ -41,7 +42,7 @@ from lerobot_cil.contract import (
 )
 from lerobot_cil.noise import TriangularSteeringNoise
 from lerobot_cil.recording.durable import install as durable_recording
-from lerobot_cil.truck import safety
+from lerobot_cil.truck import calibration, safety
 from lerobot_cil.truck.config_traxxas import TraxxasRobotConfig
 from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
 from lerobot_cil.truck.mission import (
@@ -296,8 +297,15 @@ class TraxxasRobot(Robot):
         return f"{self.__class__.__name__} {self.id}" if self.id else self.__class__.__name__  # no "None ..."
 
     def __init__(self, config: TraxxasRobotConfig):
-        super().__init__(config)
+        super().__init__(config)  # loads the saved calibration of --robot.id (_load_calibration)
         self.config = config
+        if self.calibration:
+            calibration.apply(
+                config, self.calibration, calibration.ROBOT_FIELDS, self.calibration_fpath, "robot"
+            )
+            logger.info("%s: PWM calibration from %s", self, self.calibration_fpath)
+        # A connection for lerobot-calibrate (connect(calibrate=False)): it reads, never drives.
+        self._calibration_link: MavlinkLink | None = None
         # lerobot-record makes the robot before the dataset: what it records survives a power cut.
         durable_recording()
         self.cameras = make_cameras_from_configs(config.cameras)
@@ -374,14 +382,53 @@ class TraxxasRobot(Robot):
     # ---------------------------------------------------------------- status
     @property
     def is_connected(self) -> bool:
+        if self._calibration_link is not None:
+            return True
         return self._link is not None and all(cam.is_connected for cam in self.cameras.values())
 
     @property
     def is_calibrated(self) -> bool:
-        return True  # PWM calibration lives in the config (docs/truck.md: "2. Calibrate")
+        # The PWM settings come from the saved calibration or the flags; connect() refuses any
+        # that disagree with ArduPilot's radio calibration (docs/truck.md: "2. Calibrate").
+        return True
+
+    def _load_calibration(self, fpath: Path | None = None) -> None:
+        self.calibration = calibration.load(fpath or self.calibration_fpath, tuple(calibration.ROBOT_FIELDS))
+
+    def _save_calibration(self, fpath: Path | None = None) -> None:
+        calibration.save(self.calibration, fpath or self.calibration_fpath)
 
     def calibrate(self) -> None:
-        pass
+        """`lerobot-calibrate --robot.type=traxxas --robot.id=NAME`: ArduPilot's radio calibration
+        of the overridden channels and their stick copies, saved for every later `--robot.id=NAME`."""
+        link = self._link or self._calibration_link
+        if link is None:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        ch = self.config.channels
+        channels = dict(
+            zip(
+                calibration.ROBOT_FIELDS,
+                (ch.steering, ch.throttle, ch.stick_steering, ch.stick_throttle),
+                strict=True,
+            )
+        )
+        params = link.read_params(
+            calibration.radio_param_names(channels), timeout_s=min(5.0, self.config.connect_timeout_s)
+        )
+        self.calibration = calibration.from_radio_params(params, channels)
+        self._save_calibration()
+        for name, attr in calibration.ROBOT_FIELDS.items():
+            setattr(self.config, attr, self.calibration[name])
+        logger.info(
+            "%s: ArduPilot's radio calibration saved to %s (%s); commands with --robot.id=%s use it",
+            self,
+            self.calibration_fpath,
+            ", ".join(
+                f"{name} {c.low}/{c.centre}/{c.high}{' reversed' if c.reversed else ''}"
+                for name, c in self.calibration.items()
+            ),
+            self.id,
+        )
 
     def configure(self) -> None:
         pass
@@ -412,10 +459,22 @@ class TraxxasRobot(Robot):
 
     # ---------------------------------------------------------------- connect / disconnect
     def connect(self, calibrate: bool = True) -> None:
-        if self._link is not None:
+        """Connect to drive. `calibrate=False`, as only `lerobot-calibrate` asks, opens the link to
+        read the radio calibration and nothing else: no cameras, no overrides, no driving."""
+        if self._link is not None or self._calibration_link is not None:
             raise DeviceAlreadyConnectedError(f"{self} already connected")
         cfg = self.config
         check_url(cfg.mavlink_url)  # a wrong URL or a missing serial port fails here, clearly
+        if not calibrate:
+            self._calibration_link = acquire_link(
+                cfg.mavlink_url, cfg.baud, cfg.connect_timeout_s, **cfg.link_settings()
+            )
+            logger.info(
+                "%s connected on %s to read its calibration: this connection does not drive",
+                self,
+                cfg.mavlink_url,
+            )
+            return
         self._pause_sentinel = pause_sentinel()
         link = acquire_link(cfg.mavlink_url, cfg.baud, cfg.connect_timeout_s, **cfg.link_settings())
         try:
@@ -484,7 +543,9 @@ class TraxxasRobot(Robot):
             raise TruckSetupError(
                 "ArduPilot's radio calibration and the robot's PWM settings disagree: "
                 + "; ".join(problems)
-                + " (docs/truck.md, '2. Calibrate')"
+                + f". To use ArduPilot's calibration: lerobot-calibrate --robot.type=traxxas "
+                f"--robot.id={self.id or 'NAME'} --robot.mavlink_url={cfg.mavlink_url}, then --robot.id="
+                f"{self.id or 'NAME'} in every command (docs/truck.md, '2. Calibrate')"
             )
         self._check_mode_switch(link, params)
         return params
@@ -579,6 +640,10 @@ class TraxxasRobot(Robot):
         return drives_in(self.config, mode)
 
     def disconnect(self) -> None:
+        if self._calibration_link is not None:  # it never overrode anything: nothing to make safe
+            release_link(self._calibration_link)
+            self._calibration_link = None
+            return
         link = self._link
         if link is None:
             raise DeviceNotConnectedError(f"{self} is not connected")

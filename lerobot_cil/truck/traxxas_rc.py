@@ -7,12 +7,14 @@ switches the robot's takeover detection off (the sticks move by design while rec
 
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 from lerobot.teleoperators.teleoperator import Teleoperator
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
 from lerobot_cil.contract import STEERING_COLUMN, THROTTLE_COLUMN
+from lerobot_cil.truck import calibration
 from lerobot_cil.truck.config_traxxas_rc import TraxxasRCConfig
 from lerobot_cil.truck.mavlink_link import MavlinkLink, acquire_link, check_url, release_link
 from lerobot_cil.truck.pwm import is_valid_pulse
@@ -30,8 +32,13 @@ class TraxxasRC(Teleoperator):
         return f"{self.__class__.__name__} {self.id}" if self.id else self.__class__.__name__  # no "None ..."
 
     def __init__(self, config: TraxxasRCConfig):
-        super().__init__(config)
+        super().__init__(config)  # loads the saved calibration of --teleop.id (_load_calibration)
         self.config = config
+        if self.calibration:
+            calibration.apply(
+                config, self.calibration, calibration.TELEOP_FIELDS, self.calibration_fpath, "teleop"
+            )
+            logger.info("%s: stick calibration from %s", self, self.calibration_fpath)
         self._link: MavlinkLink | None = None
         self._stale_warned = False
 
@@ -49,10 +56,35 @@ class TraxxasRC(Teleoperator):
 
     @property
     def is_calibrated(self) -> bool:
-        return True  # stick calibration lives in the config
+        return True  # from the saved calibration or the flags
+
+    def _load_calibration(self, fpath: Path | None = None) -> None:
+        self.calibration = calibration.load(fpath or self.calibration_fpath, tuple(calibration.TELEOP_FIELDS))
+
+    def _save_calibration(self, fpath: Path | None = None) -> None:
+        calibration.save(self.calibration, fpath or self.calibration_fpath)
 
     def calibrate(self) -> None:
-        pass
+        """`lerobot-calibrate --teleop.type=traxxas_rc --teleop.id=NAME`: ArduPilot's radio
+        calibration of the stick channels, saved for every later `--teleop.id=NAME`."""
+        if self._link is None:
+            raise DeviceNotConnectedError(f"{self} is not connected")
+        cfg = self.config
+        channels = {"steering": cfg.stick_steering_channel, "throttle": cfg.stick_throttle_channel}
+        params = self._link.read_params(
+            calibration.radio_param_names(channels), timeout_s=min(5.0, cfg.connect_timeout_s)
+        )
+        self.calibration = calibration.from_radio_params(params, channels)
+        self._save_calibration()
+        cfg.steering_pwm, cfg.throttle_pwm = self.calibration["steering"], self.calibration["throttle"]
+        logger.info(
+            "%s: ArduPilot's radio calibration of channels %d/%d saved to %s; commands with --teleop.id=%s use it",
+            self,
+            cfg.stick_steering_channel,
+            cfg.stick_throttle_channel,
+            self.calibration_fpath,
+            self.id,
+        )
 
     def configure(self) -> None:
         pass
