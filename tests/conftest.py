@@ -66,14 +66,29 @@ def env_observations(command: int, count: int, seed: int = 123) -> tuple[dict[st
     return observation_batch(scenes), scenes
 
 
+# The truck's tests that record video through LeRobot's CLIs: CPU-heavy themselves, run one at a time.
+REALTIME_ALONE_FILES = {"test_truck_cli.py", "test_truck_mission_cli.py"}
+
+
 @pytest.hookimpl(tryfirst=True)  # before `-m` deselects by marker
 def pytest_collection_modifyitems(items) -> None:
     # The truck's tests drive an I/O thread that must wake every 20 ms and watchdogs that call a
-    # 0.3 s silence a fault: beside CPU-heavy tests on two cores they fail for want of a core, so
-    # `make test` runs them alone, and parallel workers skip them.
-    alone = pytest.mark.skip(reason="a real-time test: run it without -n (make test runs them alone)")
+    # 0.3 s silence a fault: beside CPU-heavy tests on two cores they fail for want of a core. Two
+    # of them side by side are fine (each mostly sleeps; measured on 2 cores), so `make test` runs
+    # them two at a time (CIL_REALTIME_WORKERS=2) after the rest, then the ones that encode video
+    # one at a time; any other parallel run skips them, saying why.
+    paired = int(os.environ.get("CIL_REALTIME_WORKERS", "1"))
     for item in items:
         if item.path.name.startswith("test_truck_"):
             item.add_marker(pytest.mark.realtime)
-            if XDIST_WORKERS > 1:
-                item.add_marker(alone)
+            allowed = paired
+            if item.path.name in REALTIME_ALONE_FILES:
+                item.add_marker(pytest.mark.realtime_alone)
+                allowed = 1
+            if allowed < XDIST_WORKERS:
+                item.add_marker(
+                    pytest.mark.skip(
+                        reason=f"a real-time test: at most {allowed} at once and none beside other tests "
+                        "(make test runs them so)"
+                    )
+                )

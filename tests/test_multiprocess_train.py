@@ -21,7 +21,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("policy_type", ["cil_branched", "cil_command_input"])
+# Both policies share the training path; the default run keeps the paper's branched one.
+@pytest.mark.parametrize(
+    "policy_type", ["cil_branched", pytest.param("cil_command_input", marks=pytest.mark.slow)]
+)
 def test_two_ranks_train_to_identical_weights(three_camera_dataset, tmp_path, policy_type):
     env = {
         **os.environ,

@@ -121,7 +121,9 @@ def test_workers_still_starting_when_the_parent_dies_end_too(tmp_path):
 
 
 @LINUX_ONLY
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+# SIGTERM's path (the handler ends the pool) is also the one test_workers_end_when_the_parent_...
+# takes with a small pool; the default run keeps collect's SIGKILL, the harder one.
+@pytest.mark.parametrize("signum", [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGKILL])
 def test_collect_workers_end_when_the_command_is_stopped(tmp_path, signum):
     argv = ["-m", "lerobot_cil.sim.collect", "--town=town1", "--episodes=8", "--max_steps=2000"]
     argv += ["--video=false", "--repo_id=local/k", f"--root={tmp_path / 'data'}", "--workers=2"]

@@ -257,9 +257,21 @@ SECOND_SAVE = {8: "data", 9: "metadata", 10: "info.json", 11: "stats"}
 FIRST_SAVE_METADATA = 5
 
 
-# Each distinct state a kill can leave (after commit n is before commit n + 1).
+# Each distinct state a kill can leave (after commit n is before commit n + 1). The default run
+# keeps the two that differ most: files committed without info.json (the repair's orphans), and
+# info.json committed before the stats.
+SLOW = pytest.mark.slow
+
+
 @pytest.mark.parametrize(
-    ("commit", "when"), [(8, "before"), (8, "after"), (9, "after"), (10, "after"), (11, "after")]
+    ("commit", "when"),
+    [
+        pytest.param(8, "before", marks=SLOW),
+        pytest.param(8, "after", marks=SLOW),
+        (9, "after"),
+        (10, "after"),
+        pytest.param(11, "after", marks=SLOW),
+    ],
 )
 def test_a_kill_at_each_step_of_a_save_leaves_a_loadable_dataset(tmp_path, commit, when):
     root = tmp_path / "dataset"

@@ -476,7 +476,10 @@ def remount_read_only(disk: Path) -> None:
         time.sleep(0.01)
 
 
-@pytest.mark.parametrize("fault", ["disk_full", "read_only"])
+# Both faults take the same path (the save raises RecordingStorageError, the robot makes safe);
+# the default run keeps the full disk, the commoner one (the repair's read-only refusal is in
+# test_recording_durable).
+@pytest.mark.parametrize("fault", ["disk_full", pytest.param("read_only", marks=pytest.mark.slow)])
 def test_a_full_or_read_only_disk_stops_recording_with_the_truck_safe(truck, small_disk, tmp_path, fault):
     rover, frames = truck
     root, saves = small_disk / "drive", tmp_path / "saves"
