@@ -56,6 +56,7 @@ def test_collected_dataset_loads_with_stock_lerobot_dataset(sim_dataset):
     assert features["action"]["names"] == ["steering.pos", "throttle.pos"]
     for camera in ("center", "left", "right"):
         assert features[f"observation.images.{camera}"]["shape"] == (88, 200, 3)
+        assert features[f"observation.images.{camera}"]["dtype"] == "image"  # PNG: trains fastest
     item = dataset[5]
     assert item["observation.images.center"].shape == (3, 88, 200)
     assert item["observation.images.center"].float().std() > 0.05
@@ -424,7 +425,7 @@ def test_collect_with_workers_makes_the_same_dataset(tmp_path):
 
     def run(workers: int) -> LeRobotDataset:
         root = tmp_path / f"workers{workers}"
-        argv = ["--town=town2", "--episodes=2", "--max_steps=5"]  # three cameras, AV1 video
+        argv = ["--town=town2", "--episodes=2", "--max_steps=5", "--video=true"]  # three cameras, AV1 video
         assert collect.main([*argv, "--repo_id=local/w", f"--root={root}", f"--workers={workers}"]) == 0
         return LeRobotDataset("local/w", root=root)
 

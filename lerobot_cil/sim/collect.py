@@ -99,7 +99,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--image_height", type=int, default=88)
     parser.add_argument("--image_width", type=int, default=200)
-    parser.add_argument("--video", default="true", choices=["true", "false"], help="AV1 video or PNG images")
+    parser.add_argument(
+        "--video",
+        default="false",
+        choices=["true", "false"],
+        help="store the cameras as AV1 video (about 7x smaller) instead of PNG frames, which "
+        "lerobot-train reads 1.4-2.7x faster on two CPU cores (docs/performance.md)",
+    )
     parser.add_argument(
         "--goal_columns",
         default="false",
