@@ -14,8 +14,7 @@ from helpers import build
 
 from lerobot_cil.contract import RIGHT, STRAIGHT
 from lerobot_cil.deploy import export as export_cli
-from lerobot_cil.deploy import onnx_backend
-from lerobot_cil.policies import BranchedCILConfig, CommandInputCILConfig
+from lerobot_cil.policies import BranchedCILConfig, CommandInputCILConfig, onnx_backend
 from lerobot_cil.policies.processor_cil import COMMAND_KEY
 
 TINY = dict(

@@ -4,7 +4,7 @@
         [--dataset.repo_id=local/town1 --dataset.root=data/town1] [--policy.max_speed=8 ...]
 
 Writes OUTPUT/model.onnx (the inference path after the preprocessor, post-processing included;
-`lerobot_cil.deploy.onnx_backend`) and OUTPUT/model.json (what it was exported from, and the
+`lerobot_cil.policies.onnx_backend`) and OUTPUT/model.json (what it was exported from, and the
 parity). Parity: max |Δaction| between onnxruntime and the torch policy in float32, on generated
 observations and, with a dataset, on recorded ones; above --tolerance nothing is written and the
 exit status is 1. Other `--policy.<field>=value` flags override the checkpoint's config (the
@@ -26,7 +26,7 @@ BATCH = 16  # observations per parity batch
 
 
 def parse_args(argv: list[str] | None) -> tuple[argparse.Namespace, list[str]]:
-    from lerobot_cil.deploy.onnx_backend import PARITY_TOLERANCE
+    from lerobot_cil.policies.onnx_backend import PARITY_TOLERANCE
 
     parser = argparse.ArgumentParser(
         prog="lerobot-cil export",
@@ -137,7 +137,7 @@ def recorded_batches(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_cil.deploy.onnx_backend import ONNX_FILE, ParityError, export, metadata_path
+    from lerobot_cil.policies.onnx_backend import ONNX_FILE, ParityError, export, metadata_path
 
     args, overrides = parse_args(argv)
     try:

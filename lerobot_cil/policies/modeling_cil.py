@@ -8,7 +8,6 @@ from the image features as an auxiliary task.
 
 import math
 from contextlib import nullcontext
-from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -31,11 +30,9 @@ from lerobot_cil.policies.configuration_cil import (
     CommandInputCILConfig,
     ConvSpec,
 )
+from lerobot_cil.policies.onnx_backend import OnnxRunner, load_runner
 from lerobot_cil.policies.processor_cil import COMMAND_KEY, neutralize_non_finite
 from lerobot_cil.policies.training_compiler import TrainingCompiler, compiles_training
-
-if TYPE_CHECKING:
-    from lerobot_cil.deploy.onnx_backend import OnnxRunner
 
 
 def fc_stack(in_features: int, sizes: tuple[int, ...], dropout: float) -> nn.Sequential:
@@ -284,12 +281,10 @@ class CILPolicy(PreTrainedPolicy):
         action = self._post_process(action, batch, predicted_speed)
         return neutralize_non_finite(action)
 
-    def onnx_runner(self) -> "OnnxRunner":
+    def onnx_runner(self) -> OnnxRunner:
         """The onnxruntime session of the `onnxruntime` backend, built once: from `onnx_path`, or
         exported from the weights as they are now (later changes to the weights do not reach it)."""
         if self._onnx_runner is None:
-            from lerobot_cil.deploy.onnx_backend import load_runner
-
             self._onnx_runner = load_runner(self)
         return self._onnx_runner
 

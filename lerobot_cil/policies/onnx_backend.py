@@ -22,17 +22,30 @@ import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor, nn
 
 from lerobot_cil.contract import NUM_COMMANDS, STATE_KEY
+from lerobot_cil.policies.configuration_cil import CILConfig
 from lerobot_cil.policies.processor_cil import COMMAND_KEY
 
-if TYPE_CHECKING:
-    from lerobot_cil.policies.configuration_cil import CILConfig
-    from lerobot_cil.policies.modeling_cil import CILPolicy
+
+class ExportablePolicy(Protocol):
+    """What this backend needs of a policy (`modeling_cil.CILPolicy`): named here, so that the
+    policy imports this module and this module never imports the policy."""
+
+    config: CILConfig
+    speed_mean: Tensor
+    speed_std: Tensor
+    training: bool
+
+    def infer(self, batch: dict[str, Tensor]) -> Tensor: ...
+    def eval(self) -> Any: ...
+    def train(self, mode: bool = True) -> Any: ...
+    def state_dict(self) -> dict[str, Any]: ...
+
 
 logger = logging.getLogger(__name__)
 
@@ -78,7 +91,7 @@ class ParityError(RuntimeError):
 # --- the graph -------------------------------------------------------------------------------------
 
 
-def graph_inputs(config: "CILConfig") -> list[str]:
+def graph_inputs(config: CILConfig) -> list[str]:
     """The batch keys the graph reads, in order: the camera, the state, the command."""
     names = [config.camera_key]
     if config.state_names:
@@ -88,7 +101,7 @@ def graph_inputs(config: "CILConfig") -> list[str]:
     return names
 
 
-def command_count(config: "CILConfig") -> int:
+def command_count(config: CILConfig) -> int:
     """How many command indices the network has a branch (or a one-hot slot) for."""
     return getattr(config, "num_branches", None) or getattr(config, "num_commands", NUM_COMMANDS)
 
@@ -96,7 +109,7 @@ def command_count(config: "CILConfig") -> int:
 class InferenceGraph(nn.Module):
     """`CILPolicy.infer` on positional inputs, the form `torch.onnx.export` traces."""
 
-    def __init__(self, policy: "CILPolicy"):
+    def __init__(self, policy: ExportablePolicy):
         super().__init__()
         self.policy = policy
         self.names = graph_inputs(policy.config)
@@ -121,7 +134,7 @@ class InferenceGraph(nn.Module):
 
 
 @contextmanager
-def _float32_eval(policy: "CILPolicy") -> Iterator[None]:
+def _float32_eval(policy: ExportablePolicy) -> Iterator[None]:
     """Export and parity in float32 and eval mode, whatever the policy trains in."""
     dtype, training = policy.config.inference_dtype, policy.training
     policy.config.inference_dtype = "float32"
@@ -133,7 +146,7 @@ def _float32_eval(policy: "CILPolicy") -> Iterator[None]:
         policy.train(training)
 
 
-def export_graph(policy: "CILPolicy") -> bytes:
+def export_graph(policy: ExportablePolicy) -> bytes:
     """The ONNX model (bytes) of the policy's inference path, batch size dynamic."""
     graph = InferenceGraph(policy).eval()
     example = generated_inputs(policy, 2, seed=0)
@@ -157,7 +170,7 @@ def export_graph(policy: "CILPolicy") -> bytes:
     return buffer.getvalue()
 
 
-def generated_inputs(policy: "CILPolicy", count: int, seed: int) -> dict[str, Tensor]:
+def generated_inputs(policy: ExportablePolicy, count: int, seed: int) -> dict[str, Tensor]:
     """A batch as the preprocessor delivers it: noise images, every command in turn, and speeds
     from standstill to 20 m/s so that the speed cap and avoid-stopping rules are exercised."""
     config = policy.config
@@ -190,7 +203,7 @@ def available_providers() -> list[str]:
 class OnnxRunner:
     """One onnxruntime session of an exported graph, fed from a preprocessed LeRobot batch."""
 
-    def __init__(self, model: bytes | Path, config: "CILConfig", source: str, threads: int | None = None):
+    def __init__(self, model: bytes | Path, config: CILConfig, source: str, threads: int | None = None):
         import onnxruntime as ort
 
         expected_inputs = graph_inputs(config)
@@ -266,7 +279,7 @@ class OnnxRunner:
 
 
 def max_action_difference(
-    policy: "CILPolicy", runner: OnnxRunner, batches: Iterable[dict[str, Tensor]]
+    policy: ExportablePolicy, runner: OnnxRunner, batches: Iterable[dict[str, Tensor]]
 ) -> float:
     """max |onnxruntime action - torch float32 action| over the batches (inf if either is not finite)."""
     worst = 0.0
@@ -282,12 +295,12 @@ def max_action_difference(
 # --- what a graph was exported from ----------------------------------------------------------------
 
 
-def graph_settings(config: "CILConfig") -> dict[str, Any]:
+def graph_settings(config: CILConfig) -> dict[str, Any]:
     settings = {name: getattr(config, name) for name in GRAPH_SETTINGS if hasattr(config, name)}
     return json.loads(json.dumps(settings))  # tuples as lists, as they read back from JSON
 
 
-def weights_sha256(policy: "CILPolicy") -> str:
+def weights_sha256(policy: ExportablePolicy) -> str:
     """A hash of every saved tensor (weights, batch-norm statistics, the speed statistics)."""
     digest = hashlib.sha256()
     for name, tensor in sorted(policy.state_dict().items()):
@@ -334,7 +347,7 @@ def read_metadata(model: Path) -> dict[str, Any]:
     return metadata
 
 
-def check_exported_from(metadata: dict[str, Any], policy: "CILPolicy", model: Path) -> None:
+def check_exported_from(metadata: dict[str, Any], policy: ExportablePolicy, model: Path) -> None:
     """Refuses a graph exported from other settings or other weights than the policy's."""
     exported = metadata.get("settings", {})
     current = graph_settings(policy.config)
@@ -359,7 +372,11 @@ def check_exported_from(metadata: dict[str, Any], policy: "CILPolicy", model: Pa
 
 
 def check_parity(
-    policy: "CILPolicy", runner: OnnxRunner, batches: list[dict[str, Tensor]], tolerance: float, what: str
+    policy: ExportablePolicy,
+    runner: OnnxRunner,
+    batches: list[dict[str, Tensor]],
+    tolerance: float,
+    what: str,
 ) -> float:
     worst = max_action_difference(policy, runner, batches)
     if not worst <= tolerance:
@@ -373,7 +390,7 @@ def check_parity(
 
 
 def export(
-    policy: "CILPolicy",
+    policy: ExportablePolicy,
     output: Path,
     recorded: list[dict[str, Tensor]] | None = None,
     samples: int = 64,
@@ -426,7 +443,7 @@ def export(
     return metadata
 
 
-def load_runner(policy: "CILPolicy") -> OnnxRunner:
+def load_runner(policy: ExportablePolicy) -> OnnxRunner:
     """The session of the `onnxruntime` backend: the file of `onnx_path`, checked against the
     policy, or a graph exported from the policy's weights now; either way parity-checked."""
     config = policy.config
