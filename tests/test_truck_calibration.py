@@ -62,9 +62,15 @@ def test_lerobot_calibrate_saves_the_radio_calibration_that_the_robot_then_drive
     )
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-4000:]
     saved = json.loads((tmp_path / "maxx.json").read_text())
-    assert saved["steering"] == {"low": 1040, "centre": 1520, "high": 1980, "reversed": False}
-    assert saved["throttle"] == {"low": 1010, "centre": 1560, "high": 1990, "reversed": False}
-    assert saved["stick_steering"] == {"low": 1060, "centre": 1490, "high": 1950, "reversed": True}
+    assert saved["steering"] == {"channel": 1, "low": 1040, "centre": 1520, "high": 1980, "reversed": False}
+    assert saved["throttle"] == {"channel": 3, "low": 1010, "centre": 1560, "high": 1990, "reversed": False}
+    assert saved["stick_steering"] == {
+        "channel": 2,
+        "low": 1060,
+        "centre": 1490,
+        "high": 1950,
+        "reversed": True,
+    }
     assert saved["stick_throttle"]["centre"] == 1510
     assert not list(tmp_path.glob("*.partial"))
 
@@ -114,12 +120,20 @@ def test_the_teleoperator_saves_the_transmitters_stick_channels(rover, tmp_path)
         teleop.disconnect()
 
 
-def test_calibration_connection_never_overrides(rover, tmp_path):
-    robot = TraxxasRobot(
-        TraxxasRobotConfig(
-            id="c", calibration_dir=tmp_path, mavlink_url=f"udpout:127.0.0.1:{rover.port}", cameras={}
-        )
+ROBOT_CHANNELS = dict(zip(calibration.ROBOT_FIELDS, (1, 3, 2, 4), strict=True))
+TELEOP_CHANNELS = {"steering": 2, "throttle": 4}
+
+
+def calibration_robot(rover, tmp_path, robot_id: str | None = "c", **overrides) -> TraxxasRobot:
+    url = f"udpout:127.0.0.1:{rover.port}"
+    cfg = TraxxasRobotConfig(
+        id=robot_id, calibration_dir=tmp_path, mavlink_url=url, cameras={}, connect_timeout_s=3.0, **overrides
     )
+    return TraxxasRobot(cfg)
+
+
+def test_calibration_connection_never_overrides_and_needs_an_id(rover, tmp_path):
+    robot = calibration_robot(rover, tmp_path)
     before = len(rover.received)
     robot.connect(calibrate=False)  # as lerobot-calibrate connects: the defaults disagree with ArduPilot
     assert robot.is_connected
@@ -130,43 +144,111 @@ def test_calibration_connection_never_overrides(rover, tmp_path):
     assert not robot.is_connected
     assert all(v in (0, 65535, 65534) for o in rover.received[before:] for v in o.values), "it overrode"
 
+    nameless = calibration_robot(rover, tmp_path, robot_id=None)
+    nameless.connect(calibrate=False)
+    try:
+        with pytest.raises(ValueError, match=re.escape("pass --robot.id=NAME")):
+            nameless.calibrate()
+    finally:
+        nameless.disconnect()
+    assert not (tmp_path / "None.json").exists()
+
+
+def test_a_bad_file_stops_connect_by_name_and_lerobot_calibrate_replaces_it(rover, tmp_path):
+    (tmp_path / "c.json").write_text("{not json")
+    robot = calibration_robot(rover, tmp_path)  # made as lerobot-calibrate makes it: no error yet
+    with pytest.raises(TruckSetupError, match=r"cannot be read.*run lerobot-calibrate again") as refused:
+        robot.connect()
+    assert str(tmp_path / "c.json") in str(refused.value)
+    robot.connect(calibrate=False)
+    robot.calibrate()
+    robot.disconnect()
+    again = calibration_robot(rover, tmp_path)
+    assert again.config.steering_pwm == ChannelCalibration(1040, 1520, 1980)
+
 
 def test_the_example_in_hardware_loads_as_a_saved_calibration():
     example = Path(__file__).parents[1] / "hardware" / "calibration" / "maxx.json"
-    values = calibration.load(example, tuple(calibration.ROBOT_FIELDS))
+    values = calibration.load(example, ROBOT_CHANNELS)
     assert values["throttle"] == ChannelCalibration(1010, 1560, 1990)
 
 
-def test_a_flag_wins_over_the_saved_file_with_a_warning(tmp_path, caplog):
+def test_a_flag_wins_over_the_saved_file_field_by_field_with_a_warning(tmp_path, caplog):
     saved = {name: ChannelCalibration(1100, 1500, 1900) for name in calibration.ROBOT_FIELDS}
-    calibration.save(saved, tmp_path / "t.json")
+    calibration.save(saved, ROBOT_CHANNELS, tmp_path / "t.json")
     with caplog.at_level(logging.WARNING):
         cfg = TraxxasRobotConfig(
             id="t", calibration_dir=tmp_path, cameras={}, throttle_pwm=ChannelCalibration(1000, 1520, 2000)
         )
         robot = TraxxasRobot(cfg)
     assert robot.config.steering_pwm == ChannelCalibration(1100, 1500, 1900)
-    assert robot.config.throttle_pwm == ChannelCalibration(1000, 1520, 2000)
-    assert "--robot.throttle_pwm" in caplog.text and "drop the flag" in caplog.text
+    # As `--robot.throttle_pwm.centre=1520` parses: only the centre differs from the defaults.
+    assert robot.config.throttle_pwm == ChannelCalibration(1100, 1520, 1900)
+    assert "--robot.throttle_pwm: centre=1520" in caplog.text and "drop the flag" in caplog.text
     assert calibration.robot_calibration_file(cfg) == robot.calibration_fpath
+
+
+GOOD_ENTRY = {"channel": 1, "low": 1000, "centre": 1500, "high": 2000, "reversed": False}
+
+
+def entries(**steering) -> str:
+    """A robot file with the four channels right and the steering entry changed as given."""
+    good = {n: {**GOOD_ENTRY, "channel": c} for n, c in ROBOT_CHANNELS.items()}
+    return json.dumps({**good, "steering": {**good["steering"], **steering}})
 
 
 @pytest.mark.parametrize(
     "content, message",
     [
         ("{not json", "cannot be read"),
-        (json.dumps({"steering": {"low": 1000, "centre": 1500, "high": 2000}}), "should hold the channels"),
-        (
-            json.dumps({n: {"low": 1600, "centre": 1500, "high": 2000} for n in calibration.ROBOT_FIELDS}),
-            "low < centre < high",
-        ),
+        (json.dumps({"steering": GOOD_ENTRY, "throttle": GOOD_ENTRY}), "should hold the channels"),
+        (entries(low=1600), "low < centre < high"),
+        (entries(reversed="false"), "reversed='false'"),  # a string would read as reversed
+        (entries(low=1040.6), "low=1040.6"),
+        (entries(low=True), "low=True"),
+        (entries(channel=5), "read from RC channel 5, but steering is channel 1"),
+        (json.dumps({n: {"channel": c} for n, c in ROBOT_CHANNELS.items()}), "expected exactly"),
     ],
 )
 def test_a_bad_calibration_file_is_refused_by_name(tmp_path, content, message):
     (tmp_path / "bad.json").write_text(content)
-    with pytest.raises(calibration.CalibrationFileError, match=message) as raised:
-        TraxxasRobot(TraxxasRobotConfig(id="bad", calibration_dir=tmp_path, cameras={}))
-    assert str(tmp_path / "bad.json") in str(raised.value)
+    with pytest.raises(calibration.CalibrationFileError, match=re.escape(message)) as raised:
+        calibration.load(tmp_path / "bad.json", ROBOT_CHANNELS)
+    assert str(tmp_path / "bad.json") in str(raised.value) and "lerobot-calibrate" in str(raised.value)
+
+
+def test_sticks_that_would_read_moved_or_reversed_are_refused(rover, tmp_path):
+    """The robot's stick copies and the teleoperator's file are checked against ArduPilot too: a
+    stale throttle centre reads a stick at rest as reverse, a lost reversal mirrors the steering."""
+    calibrated = calibration.from_radio_params(RADIO_CALIBRATION, TELEOP_CHANNELS)
+    stale = {
+        "steering": ChannelCalibration(1060, 1490, 1950),
+        "throttle": ChannelCalibration(1080, 1600, 1930),
+    }
+    calibration.save(stale, TELEOP_CHANNELS, tmp_path / "tx.json")
+    url = f"udpout:127.0.0.1:{rover.port}"
+    teleop = TraxxasRC(
+        TraxxasRCConfig(id="tx", calibration_dir=tmp_path, mavlink_url=url, connect_timeout_s=3.0)
+    )
+    with pytest.raises(calibration.CalibrationMismatch) as refused:
+        teleop.connect()
+    assert "--teleop.throttle_pwm.centre=1600 but RC4_TRIM is 1510" in str(refused.value)
+    assert "--teleop.steering_pwm.reversed=false but RC2_REVERSED is 1" in str(refused.value)
+    assert not teleop.is_connected
+    calibration.save(calibrated, TELEOP_CHANNELS, tmp_path / "tx.json")
+    TraxxasRC(TraxxasRCConfig(id="tx", calibration_dir=tmp_path, mavlink_url=url, connect_timeout_s=3.0))
+
+    robot = calibration_robot(
+        rover,
+        tmp_path,
+        robot_id=None,
+        steering_pwm=ChannelCalibration(1040, 1520, 1980),
+        throttle_pwm=ChannelCalibration(1010, 1560, 1990),
+    )  # the overridden channels right, the stick copies at the defaults: channel 2 is reversed
+    with pytest.raises(
+        TruckSetupError, match=re.escape("--robot.stick_steering_pwm.reversed=false but RC2_REVERSED is 1")
+    ):
+        robot.connect()
 
 
 def test_an_unusable_radio_calibration_is_refused_with_the_fix():
@@ -180,8 +262,8 @@ def test_an_unusable_radio_calibration_is_refused_with_the_fix():
 def test_truck_check_checks_with_the_saved_calibration_of_its_robot_id(rover, tmp_path, capsys):
     from lerobot_cil import cli
 
-    channels = dict(zip(calibration.ROBOT_FIELDS, (1, 3, 2, 4), strict=True))
-    calibration.save(calibration.from_radio_params(RADIO_CALIBRATION, channels), tmp_path / "maxx.json")
+    saved = calibration.from_radio_params(RADIO_CALIBRATION, ROBOT_CHANNELS)
+    calibration.save(saved, ROBOT_CHANNELS, tmp_path / "maxx.json")
 
     def radio_calibration_row(*flags: str) -> tuple[str, str]:
         url = f"udpout:127.0.0.1:{rover.port}"
@@ -201,3 +283,14 @@ def test_truck_check_checks_with_the_saved_calibration_of_its_robot_id(rover, tm
     # Without the id it FAILs (the defaults are not ArduPilot's): test_truck_check covers that row.
     row, out = radio_calibration_row("--robot.id=maxx", f"--robot.calibration_dir={tmp_path}")
     assert "PASS" in row and f"PWM calibration from {tmp_path / 'maxx.json'}" in out, out
+
+
+def test_a_factory_radio_is_saved_with_a_warning_and_a_bad_teleop_url_names_its_flag(caplog):
+    factory = {f"RC2_{k}": v for k, v in (("MIN", 1100), ("TRIM", 1500), ("MAX", 1900), ("REVERSED", 0))}
+    with caplog.at_level(logging.WARNING):
+        assert calibration.from_radio_params(factory, {"steering": 2})["steering"] == ChannelCalibration(
+            1100, 1500, 1900
+        )
+    assert "factory calibration 1100/1500/1900" in caplog.text and "calibrate the radio" in caplog.text
+    with pytest.raises(FileNotFoundError, match=re.escape("--teleop.mavlink_url")):
+        TraxxasRC(TraxxasRCConfig(id="x", mavlink_url="/dev/ttyNOPE")).connect()

@@ -86,11 +86,11 @@ class LinkIdentityError(ValueError):
     pass
 
 
-def check_url(url: str) -> str:
+def check_url(url: str, flag: str = "--robot.mavlink_url") -> str:
     """Validate a MAVLink endpoint before anything is opened; returns it unchanged.
 
     A serial device must exist (FileNotFoundError otherwise); a network URL must be
-    scheme:host:port with a scheme pymavlink knows.
+    scheme:host:port with a scheme pymavlink knows. `flag` is the setting named in the error.
     """
     if not url:
         raise MavlinkURLError("mavlink_url is empty: give a serial device (/dev/ttyTHS1) or udpin:HOST:PORT")
@@ -98,7 +98,7 @@ def check_url(url: str) -> str:
         if not os.path.exists(url):
             raise FileNotFoundError(
                 f"MAVLink serial port {url} does not exist: check the autopilot's TELEM cable and "
-                f"--robot.mavlink_url (on a Jetson the 40-pin UART is /dev/ttyTHS1, a USB cable "
+                f"{flag} (on a Jetson the 40-pin UART is /dev/ttyTHS1, a USB cable "
                 f"shows up as /dev/ttyACM0)"
             )
         return url

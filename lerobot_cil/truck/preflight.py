@@ -39,6 +39,7 @@ from lerobot_cil.truck.telemetry import (
 from lerobot_cil.truck.traxxas import (
     ENGAGE_SWITCH_UP_US,
     RC_OPTIONS_REFUSED,
+    calibrated_channels,
     calibration_mismatches,
     calibration_params,
     gcs_sysid,
@@ -227,10 +228,17 @@ def _autopilot_checks(cfg: TraxxasRobotConfig, state: VehicleState, params: dict
         Check(
             "radio calibration",
             not problems,
-            f"RC{ch.steering}_* and RC{ch.throttle}_* agree with --robot.steering_pwm / throttle_pwm"
+            f"RC{ch.steering}_*, RC{ch.throttle}_* and the stick copies' RC{ch.stick_steering}_*, "
+            f"RC{ch.stick_throttle}_* agree with --robot.*_pwm"
             if not problems
             else "; ".join(p.split(": ", 1)[0] for p in problems),
-            "; ".join(p.split(": ", 1)[-1] for p in problems),
+            "; ".join(p.split(": ", 1)[-1] for p in problems)
+            + (
+                "; or save ArduPilot's calibration for this truck: lerobot-calibrate --robot.type=traxxas "
+                f"--robot.id={cfg.id or 'NAME'} --robot.mavlink_url={cfg.mavlink_url}, then --robot.id in every command"
+                if problems
+                else ""
+            ),
         )
     )
     checks.append(_failsafe_check(params))
@@ -691,7 +699,7 @@ def main(argv: list[str] | None = None) -> int:
     saved = calibration.robot_calibration_file(cfg.robot)
     if saved.is_file():  # checked as the robot would drive: with --robot.id's saved calibration
         try:
-            values = calibration.load(saved, tuple(calibration.ROBOT_FIELDS))
+            values = calibration.load(saved, calibrated_channels(cfg.robot))
         except calibration.CalibrationFileError as e:
             print(f"truck-check: {e}", file=sys.stderr)
             return 2

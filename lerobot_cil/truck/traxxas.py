@@ -201,6 +201,7 @@ def calibration_mismatches(cfg: TraxxasRobotConfig, params: dict[str, float]) ->
                 f"{str(pwm.reversed).lower()}: the companion's {name} would act the wrong way round. Set "
                 f"--robot.{name}_pwm.reversed={str(bool(params[p + 'REVERSED'])).lower()}"
             )
+    problems += stick_mismatches(cfg, params)[0]
     return problems
 
 
@@ -285,8 +286,24 @@ def steering_gesture_guard(cfg: TraxxasRobotConfig, params: dict[str, float]) ->
 
 
 def calibration_params(cfg: TraxxasRobotConfig) -> list[str]:
-    """The RCn_* radio calibration parameters of the two channels the robot overrides."""
-    return [f"RC{c}_{k}" for c in cfg.channels.overridden() for k in CALIBRATION_PARAMS]
+    """The RCn_* radio calibration parameters of the channels the robot overrides and of the
+    stick copies it reads."""
+    return [f"RC{c}_{k}" for c in calibrated_channels(cfg).values() for k in CALIBRATION_PARAMS]
+
+
+def calibrated_channels(cfg: TraxxasRobotConfig) -> dict[str, int]:
+    """The robot's calibration file's entries -> their RC channels."""
+    ch = cfg.channels
+    channels = (ch.steering, ch.throttle, ch.stick_steering, ch.stick_throttle)
+    return dict(zip(calibration.ROBOT_FIELDS, channels, strict=True))
+
+
+def stick_mismatches(cfg: TraxxasRobotConfig, params: dict[str, float]) -> tuple[list[str], list[str]]:
+    """How --robot.stick_*_pwm disagree with ArduPilot's calibration of the stick copies:
+    (refused, warned), as calibration.input_mismatches says."""
+    sticks = {k: v for k, v in calibrated_channels(cfg).items() if k.startswith("stick_")}
+    current = {k: getattr(cfg, attr) for k, attr in calibration.ROBOT_FIELDS.items()}
+    return calibration.input_mismatches(current, sticks, params, "robot")
 
 
 class TraxxasRobot(Robot):
@@ -297,13 +314,20 @@ class TraxxasRobot(Robot):
         return f"{self.__class__.__name__} {self.id}" if self.id else self.__class__.__name__  # no "None ..."
 
     def __init__(self, config: TraxxasRobotConfig):
-        super().__init__(config)  # loads the saved calibration of --robot.id (_load_calibration)
         self.config = config
+        self._calibration_error: calibration.CalibrationFileError | None = None
+        super().__init__(config)  # loads the saved calibration of --robot.id (_load_calibration)
         if self.calibration:
             calibration.apply(
                 config, self.calibration, calibration.ROBOT_FIELDS, self.calibration_fpath, "robot"
             )
             logger.info("%s: PWM calibration from %s", self, self.calibration_fpath)
+        elif config.id is not None and self._calibration_error is None:
+            logger.info(
+                "%s: no calibration saved at %s: the --robot.*_pwm settings apply",
+                self,
+                self.calibration_fpath,
+            )
         # A connection for lerobot-calibrate (connect(calibrate=False)): it reads, never drives.
         self._calibration_link: MavlinkLink | None = None
         # lerobot-record makes the robot before the dataset: what it records survives a power cut.
@@ -388,45 +412,52 @@ class TraxxasRobot(Robot):
 
     @property
     def is_calibrated(self) -> bool:
-        # The PWM settings come from the saved calibration or the flags; connect() refuses any
-        # that disagree with ArduPilot's radio calibration (docs/truck.md: "2. Calibrate").
-        return True
+        # A saved calibration loaded, or a connection whose check against ArduPilot's radio
+        # calibration passed (connect() refuses PWM settings that disagree with it).
+        return bool(self.calibration) or self._link is not None
 
     def _load_calibration(self, fpath: Path | None = None) -> None:
-        self.calibration = calibration.load(fpath or self.calibration_fpath, tuple(calibration.ROBOT_FIELDS))
+        """Called by LeRobot's Robot.__init__ when the file exists. A bad file is kept as an error
+        that connect() raises, so that lerobot-calibrate can still replace it."""
+        try:
+            self.calibration = calibration.load(
+                fpath or self.calibration_fpath, calibrated_channels(self.config)
+            )
+        except calibration.CalibrationFileError as e:
+            self.calibration, self._calibration_error = {}, e
 
     def _save_calibration(self, fpath: Path | None = None) -> None:
-        calibration.save(self.calibration, fpath or self.calibration_fpath)
+        calibration.save(self.calibration, calibrated_channels(self.config), fpath or self.calibration_fpath)
 
     def calibrate(self) -> None:
         """`lerobot-calibrate --robot.type=traxxas --robot.id=NAME`: ArduPilot's radio calibration
         of the overridden channels and their stick copies, saved for every later `--robot.id=NAME`."""
-        link = self._link or self._calibration_link
+        if self._link is not None:
+            raise DeviceAlreadyConnectedError(
+                f"{self} is connected to drive: disconnect first (lerobot-calibrate connects to read only)"
+            )
+        link = self._calibration_link
         if link is None:
             raise DeviceNotConnectedError(f"{self} is not connected")
-        ch = self.config.channels
-        channels = dict(
-            zip(
-                calibration.ROBOT_FIELDS,
-                (ch.steering, ch.throttle, ch.stick_steering, ch.stick_throttle),
-                strict=True,
+        if self.id is None:
+            raise ValueError(
+                "pass --robot.id=NAME (a name for this truck): the calibration is saved as NAME.json and "
+                "loaded by every command with the same --robot.id"
             )
-        )
+        channels = calibrated_channels(self.config)
         params = link.read_params(
             calibration.radio_param_names(channels), timeout_s=min(5.0, self.config.connect_timeout_s)
         )
         self.calibration = calibration.from_radio_params(params, channels)
         self._save_calibration()
+        self._calibration_error = None
         for name, attr in calibration.ROBOT_FIELDS.items():
             setattr(self.config, attr, self.calibration[name])
         logger.info(
             "%s: ArduPilot's radio calibration saved to %s (%s); commands with --robot.id=%s use it",
             self,
             self.calibration_fpath,
-            ", ".join(
-                f"{name} {c.low}/{c.centre}/{c.high}{' reversed' if c.reversed else ''}"
-                for name, c in self.calibration.items()
-            ),
+            calibration.describe(self.calibration),
             self.id,
         )
 
@@ -465,6 +496,8 @@ class TraxxasRobot(Robot):
             raise DeviceAlreadyConnectedError(f"{self} already connected")
         cfg = self.config
         check_url(cfg.mavlink_url)  # a wrong URL or a missing serial port fails here, clearly
+        if calibrate and self._calibration_error is not None:
+            raise TruckSetupError(str(self._calibration_error))
         if not calibrate:
             self._calibration_link = acquire_link(
                 cfg.mavlink_url, cfg.baud, cfg.connect_timeout_s, **cfg.link_settings()
@@ -538,10 +571,13 @@ class TraxxasRobot(Robot):
         self._check_gcs_sysid(params)
         self._check_override_settings(params)
         self._check_channel_map(params)
+        for warning in stick_mismatches(cfg, params)[1]:
+            logger.warning("%s: the driver's stick reads scaled differently from ArduPilot's", warning)
         problems = calibration_mismatches(cfg, params)
         if problems:
+            saved = f" (the robot's values are from {self.calibration_fpath})" if self.calibration else ""
             raise TruckSetupError(
-                "ArduPilot's radio calibration and the robot's PWM settings disagree: "
+                f"ArduPilot's radio calibration and the robot's PWM settings{saved} disagree: "
                 + "; ".join(problems)
                 + f". To use ArduPilot's calibration: lerobot-calibrate --robot.type=traxxas "
                 f"--robot.id={self.id or 'NAME'} --robot.mavlink_url={cfg.mavlink_url}, then --robot.id="

@@ -32,13 +32,20 @@ class TraxxasRC(Teleoperator):
         return f"{self.__class__.__name__} {self.id}" if self.id else self.__class__.__name__  # no "None ..."
 
     def __init__(self, config: TraxxasRCConfig):
-        super().__init__(config)  # loads the saved calibration of --teleop.id (_load_calibration)
         self.config = config
+        self._calibration_error: calibration.CalibrationFileError | None = None
+        super().__init__(config)  # loads the saved calibration of --teleop.id (_load_calibration)
         if self.calibration:
             calibration.apply(
                 config, self.calibration, calibration.TELEOP_FIELDS, self.calibration_fpath, "teleop"
             )
             logger.info("%s: stick calibration from %s", self, self.calibration_fpath)
+        elif config.id is not None and self._calibration_error is None:
+            logger.info(
+                "%s: no calibration saved at %s: the --teleop.*_pwm settings apply",
+                self,
+                self.calibration_fpath,
+            )
         self._link: MavlinkLink | None = None
         self._stale_warned = False
 
@@ -56,33 +63,52 @@ class TraxxasRC(Teleoperator):
 
     @property
     def is_calibrated(self) -> bool:
-        return True  # from the saved calibration or the flags
+        # A saved calibration loaded, or a connection whose check against ArduPilot's passed.
+        return bool(self.calibration) or self._link is not None
+
+    def _channels(self) -> dict[str, int]:
+        return {
+            "steering": self.config.stick_steering_channel,
+            "throttle": self.config.stick_throttle_channel,
+        }
 
     def _load_calibration(self, fpath: Path | None = None) -> None:
-        self.calibration = calibration.load(fpath or self.calibration_fpath, tuple(calibration.TELEOP_FIELDS))
+        """Called by LeRobot's Teleoperator.__init__ when the file exists. A bad file is kept as an
+        error that connect() raises, so that lerobot-calibrate can still replace it."""
+        try:
+            self.calibration = calibration.load(fpath or self.calibration_fpath, self._channels())
+        except calibration.CalibrationFileError as e:
+            self.calibration, self._calibration_error = {}, e
 
     def _save_calibration(self, fpath: Path | None = None) -> None:
-        calibration.save(self.calibration, fpath or self.calibration_fpath)
+        calibration.save(self.calibration, self._channels(), fpath or self.calibration_fpath)
 
     def calibrate(self) -> None:
         """`lerobot-calibrate --teleop.type=traxxas_rc --teleop.id=NAME`: ArduPilot's radio
         calibration of the stick channels, saved for every later `--teleop.id=NAME`."""
         if self._link is None:
             raise DeviceNotConnectedError(f"{self} is not connected")
+        if self.id is None:
+            raise ValueError(
+                "pass --teleop.id=NAME (a name for this transmitter): the calibration is saved as "
+                "NAME.json and loaded by every command with the same --teleop.id"
+            )
         cfg = self.config
-        channels = {"steering": cfg.stick_steering_channel, "throttle": cfg.stick_throttle_channel}
+        channels = self._channels()
         params = self._link.read_params(
             calibration.radio_param_names(channels), timeout_s=min(5.0, cfg.connect_timeout_s)
         )
         self.calibration = calibration.from_radio_params(params, channels)
         self._save_calibration()
+        self._calibration_error = None
         cfg.steering_pwm, cfg.throttle_pwm = self.calibration["steering"], self.calibration["throttle"]
         logger.info(
-            "%s: ArduPilot's radio calibration of channels %d/%d saved to %s; commands with --teleop.id=%s use it",
+            "%s: ArduPilot's radio calibration of channels %d/%d saved to %s (%s); commands with --teleop.id=%s use it",
             self,
             cfg.stick_steering_channel,
             cfg.stick_throttle_channel,
             self.calibration_fpath,
+            calibration.describe(self.calibration),
             self.id,
         )
 
@@ -93,7 +119,7 @@ class TraxxasRC(Teleoperator):
         if self._link is not None:
             raise DeviceAlreadyConnectedError(f"{self} already connected")
         cfg = self.config
-        check_url(cfg.mavlink_url)
+        check_url(cfg.mavlink_url, "--teleop.mavlink_url")
         self._link = acquire_link(
             cfg.mavlink_url,
             cfg.baud,
@@ -104,7 +130,33 @@ class TraxxasRC(Teleoperator):
             target_component=cfg.target_component,
         )
         self._link.teleop_readers += 1
+        if calibrate:  # lerobot-calibrate (calibrate=False) comes to replace what disagrees
+            try:
+                self._check_calibration(self._link)
+            except BaseException:
+                self.disconnect()
+                raise
         logger.info("%s reading the transmitter on %s", self, cfg.mavlink_url)
+
+    def _check_calibration(self, link: MavlinkLink) -> None:
+        """Refuse stick settings under which a stick at rest reads as moved or the wrong way round
+        (they would drive the truck while recording); warn about ends that only scale it."""
+        if self._calibration_error is not None:
+            raise calibration.CalibrationMismatch(str(self._calibration_error))
+        cfg = self.config
+        channels = self._channels()
+        names = [f"RC{c}_{k}" for c in channels.values() for k in ("MIN", "TRIM", "MAX", "DZ", "REVERSED")]
+        params = link.read_params(names, timeout_s=min(3.0, cfg.connect_timeout_s))
+        current = {"steering": cfg.steering_pwm, "throttle": cfg.throttle_pwm}
+        refused, warned = calibration.input_mismatches(current, channels, params, "teleop")
+        for warning in warned:
+            logger.warning("%s: the stick reads scaled differently from ArduPilot's", warning)
+        if refused:
+            saved = f" (values from {self.calibration_fpath})" if self.calibration else ""
+            raise calibration.CalibrationMismatch(
+                f"ArduPilot's radio calibration and the transmitter's settings{saved} disagree: "
+                + "; ".join(refused)
+            )
 
     def get_action(self) -> dict[str, Any]:
         if self._link is None:
