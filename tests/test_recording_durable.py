@@ -28,8 +28,8 @@ ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
 # a save, or mid-episode, where the test says, not only where chance puts it.
 KILL_AT_COMMIT = """
 import os, signal, sys
-import lerobot_cil.recording.durable as durable
-real, count = durable.commit_file, [0]
+import lerobot_cil.recording.atomic as atomic
+real, count = atomic.commit_file, [0]
 def commit(partial, final):
     count[0] += 1
     kill = count[0] == int(os.environ["KILL_AT"])
@@ -38,7 +38,7 @@ def commit(partial, final):
     real(partial, final)
     if kill and os.environ["KILL_WHEN"] == "after":
         os.killpg(0, signal.SIGKILL)
-durable.commit_file = commit
+atomic.commit_file = commit
 if os.environ.get("KILL_AT_FRAME"):  # or mid-episode: at the recording's n-th frame
     from lerobot.datasets.dataset_writer import DatasetWriter
     add_frame, frames = DatasetWriter.add_frame, [0]
@@ -214,14 +214,14 @@ def test_repair_keeps_the_longest_complete_prefix(finished, tmp_path, damage):
 
 
 def test_a_repair_killed_half_way_finishes_when_run_again(finished, tmp_path, monkeypatch):
-    import lerobot_cil.recording.durable as durable
+    import lerobot_cil.recording.atomic as atomic
     import lerobot_cil.recording.repair as repair
 
     root = copy_of(finished, tmp_path)
     sorted((root / "videos/observation.images.center").glob("*/*.mp4"))[2].unlink()
     plan = plan_repair(root)
     commits = []
-    real_commit = durable.commit_file
+    real_commit = atomic.commit_file
 
     def power_cut_on_the_second_file(partial: Path, final: Path) -> None:
         commits.append(final)
@@ -229,7 +229,7 @@ def test_a_repair_killed_half_way_finishes_when_run_again(finished, tmp_path, mo
             raise KeyboardInterrupt("power cut")
         real_commit(partial, final)
 
-    monkeypatch.setattr(durable, "commit_file", power_cut_on_the_second_file)
+    monkeypatch.setattr(atomic, "commit_file", power_cut_on_the_second_file)
     monkeypatch.setattr(repair, "commit_file", power_cut_on_the_second_file)
     with pytest.raises(KeyboardInterrupt):
         apply_repair(plan)

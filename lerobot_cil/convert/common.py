@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from lerobot_cil.contract import FOLLOW, LEFT, RIGHT, STRAIGHT
-from lerobot_cil.recording.durable import write_json_atomic
+from lerobot_cil.recording.atomic import write_json_atomic
 
 # CARLA's planner codes (0.8 data collector, CoRL2017): 2 follow lane, 3 left, 4 right, 5 straight.
 # 0 ("REACH_GOAL") appears in the files too, rarely, at the end of a route: we map it to follow.

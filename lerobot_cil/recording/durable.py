@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import errno
 import functools
-import json
 import logging
 import os
 import time
@@ -31,9 +30,11 @@ import types
 from pathlib import Path
 from typing import Any
 
+from lerobot_cil.recording import atomic
+from lerobot_cil.recording.repair import plan_repair
+
 logger = logging.getLogger(__name__)
 
-PARTIAL_SUFFIX = ".partial"
 # Off switch, to measure stock LeRobot beside it (`power-cut-test --durable=false`).
 DURABLE_ENV = "LEROBOT_CIL_DURABLE"
 # Where each save that returned appends "<episode> <total frames> <seconds the save took>": the
@@ -51,44 +52,6 @@ class DatasetNeedsRepair(RuntimeError):
     """A dataset left by an interrupted recording: repair it before recording more into it."""
 
 
-def fsync_path(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def commit_file(partial: Path, final: Path) -> None:
-    """`partial` becomes `final` in one step, its bytes and the rename both on the disk."""
-    fsync_path(partial)
-    os.replace(partial, final)
-    fsync_path(final.parent)
-
-
-def partial_path(final: Path) -> Path:
-    return final.with_name(final.name + PARTIAL_SUFFIX)
-
-
-def write_json_atomic(data: Any, fpath: Path) -> None:
-    """LeRobot's `write_json` (same text), through a `.partial` file and a rename."""
-    fpath = Path(fpath)
-    fpath.parent.mkdir(exist_ok=True, parents=True)
-    partial = partial_path(fpath)
-    with open(partial, "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=4, ensure_ascii=False)
-    commit_file(partial, fpath)
-
-
-def write_parquet_atomic(frame: Any, path: Path) -> None:
-    """`frame.to_parquet(path)` (a pandas frame), through a `.partial` file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = partial_path(path)
-    frame.to_parquet(partial)
-    commit_file(partial, path)
-
-
 def _atomic_parquet_writer_class() -> type:
     import pyarrow.parquet as pq
 
@@ -97,13 +60,13 @@ def _atomic_parquet_writer_class() -> type:
 
         def __init__(self, where: str | Path, schema: Any, **kwargs: Any) -> None:
             self.final_path = Path(where)
-            super().__init__(str(partial_path(self.final_path)), schema, **kwargs)
+            super().__init__(str(atomic.partial_path(self.final_path)), schema, **kwargs)
 
         def close(self) -> None:
             was_open = self.is_open
             super().close()
             if was_open:
-                commit_file(partial_path(self.final_path), self.final_path)
+                atomic.commit_file(atomic.partial_path(self.final_path), self.final_path)
 
     return AtomicParquetWriter
 
@@ -163,8 +126,8 @@ def install() -> None:
     parquet = _parquet_module_with(_atomic_parquet_writer_class())
     dataset_writer.pq = parquet
     dataset_metadata.pq = parquet
-    io_utils.write_json = write_json_atomic  # write_info and write_stats look it up there
-    dataset_metadata.write_tasks = lambda tasks, root: write_parquet_atomic(
+    io_utils.write_json = atomic.write_json_atomic  # write_info and write_stats look it up there
+    dataset_metadata.write_tasks = lambda tasks, root: atomic.write_parquet_atomic(
         tasks, Path(root) / DEFAULT_TASKS_PATH
     )
 
@@ -200,8 +163,8 @@ def install() -> None:
             chunk_index=metadata[f"videos/{video_key}/chunk_index"],
             file_index=metadata[f"videos/{video_key}/file_index"],
         )
-        fsync_path(path)
-        fsync_path(path.parent)
+        atomic.fsync_path(path)
+        atomic.fsync_path(path.parent)
         return metadata
 
     save_episode = Writer.save_episode
@@ -290,8 +253,6 @@ def journal_save(episode: int, total_frames: int, seconds: float) -> None:
 
 def refuse_unrepaired(root: Path) -> None:
     """Raise `DatasetNeedsRepair` if `root` holds what an interrupted recording leaves."""
-    from lerobot_cil.recording.repair import plan_repair
-
     plan = plan_repair(root)
     if not plan.clean:
         raise DatasetNeedsRepair(

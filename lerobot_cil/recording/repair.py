@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_cil.recording.durable import PARTIAL_SUFFIX, commit_file, partial_path, write_json_atomic
+from lerobot_cil.recording.atomic import PARTIAL_SUFFIX, commit_file, partial_path, write_json_atomic
 
 INFO_PATH = "meta/info.json"
 STATS_PATH = "meta/stats.json"
