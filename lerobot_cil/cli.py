@@ -10,11 +10,11 @@ import sys
 # subcommand -> (module with a `main(argv) -> int`, one-line description)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": (
-        "lerobot_cil.demo",
+        "lerobot_cil.experiments.demo",
         "the main job: collect in the simulator, train with lerobot-train, benchmark",
     ),
     "demo-commands": (
-        "lerobot_cil.demo_commands",
+        "lerobot_cil.experiments.demo_commands",
         "command following in minutes on generated frames, against a non-conditional model",
     ),
     "throughput": (
@@ -46,7 +46,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "a policy drives in cil_town, the expert takes over off the lane: corrections as a dataset",
     ),
     "dagger-round": (
-        "lerobot_cil.dagger_round",
+        "lerobot_cil.experiments.dagger_round",
         "one DAgger round: benchmark, corrections, aggregate, lerobot-train --policy.path, benchmark",
     ),
     "benchmark": (
@@ -54,7 +54,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "CoRL2017-style driving benchmark in cil_town (a policy or --expert)",
     ),
     "reproduce": (
-        "lerobot_cil.reproduce",
+        "lerobot_cil.experiments.reproduce",
         "the paper's Table 1: collect, train every row with lerobot-train, benchmark, report",
     ),
     "sim-throughput": (
@@ -62,7 +62,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "measure the simulator's steps/s (render, physics, expert)",
     ),
     "drive-report": (
-        "lerobot_cil.drive_report",
+        "lerobot_cil.experiments.drive_report",
         "the paper's truck report of a recorded drive: time, distance, interventions, missed turns",
     ),
     "town-mission": (

@@ -25,7 +25,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 import lerobot_cil  # noqa: F401  (registers the policy types)
 from lerobot_cil.contract import ACTION_KEY, COMMAND_COLUMN, SPEED_COLUMN, STATE_KEY, image_key
-from lerobot_cil.synthetic import write_command_following_dataset
+from lerobot_cil.experiments.synthetic import write_command_following_dataset
 
 
 def old_side_cameras(self, batch):

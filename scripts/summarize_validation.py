@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-from lerobot_cil.reproduce_report import NEVER_MOVED_M
+from lerobot_cil.experiments.reproduce_report import NEVER_MOVED_M
 
 
 def summary(path: Path) -> str:

@@ -13,8 +13,12 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_cil.machine import available_cores
-from lerobot_cil.synthetic import observation_batch, random_scenes, write_command_following_dataset
+from lerobot_cil.experiments.synthetic import (
+    observation_batch,
+    random_scenes,
+    write_command_following_dataset,
+)
+from lerobot_cil.runtime.machine import available_cores
 
 # Under pytest-xdist each worker takes its share of the cores for torch, and so do the processes
 # its tests start (OMP_NUM_THREADS, unless the user set it): with more threads than cores,

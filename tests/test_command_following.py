@@ -6,8 +6,8 @@ from conftest import env_observations, load
 from helpers import FAST_FIT, build, fit
 
 from lerobot_cil.contract import COMMAND_NAMES, LEFT, RIGHT
+from lerobot_cil.experiments.synthetic import expert_action
 from lerobot_cil.policies import BranchedCILConfig, CommandInputCILConfig
-from lerobot_cil.synthetic import expert_action
 
 STEPS = 120
 # Each policy trains in the machine's default precision ("auto": bfloat16 where the CPU multiplies it

@@ -8,7 +8,7 @@ import pytest
 
 from lerobot_cil.contract import FOLLOW, HEADING_COLUMN, INTERVENTION_COLUMN, LEFT, RIGHT, STATE_KEY
 from lerobot_cil.dataset import contract_features, create_dataset
-from lerobot_cil.drive_report import Drive, main, report, turns_of
+from lerobot_cil.experiments.drive_report import Drive, main, report, turns_of
 
 FPS = 10
 

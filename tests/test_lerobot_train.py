@@ -12,9 +12,9 @@ from conftest import env_observations, load
 from helpers import batch_of, build
 
 from lerobot_cil.contract import LEFT
+from lerobot_cil.experiments.synthetic import write_command_following_dataset
 from lerobot_cil.policies import BranchedCILConfig
 from lerobot_cil.policies.processor_cil import COMMAND_KEY
-from lerobot_cil.synthetic import write_command_following_dataset
 
 TRUCK_DIAGNOSTICS = ("steering_noise.pos", "takeover.pos")
 LEROBOT_TRAIN = str(Path(sys.executable).with_name("lerobot-train"))

@@ -84,7 +84,7 @@ def test_single_env_frame_with_float_command(branched):
 
 
 def test_larger_frames_are_cropped_and_resized(tmp_path):
-    from lerobot_cil.synthetic import write_command_following_dataset
+    from lerobot_cil.experiments.synthetic import write_command_following_dataset
 
     root = tmp_path / "large"
     big = write_command_following_dataset(root, episodes=1, frames_per_episode=4, image_size=(120, 240))

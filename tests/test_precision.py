@@ -18,7 +18,7 @@ XEON = {"vendor_id": "GenuineIntel", "cpu family": "6", "model": "143", "flags":
 def cpu(monkeypatch):
     def use(fields):
         monkeypatch.setattr(precision, "cpuinfo", lambda: fields)
-        monkeypatch.setattr("lerobot_cil.machine.available_cores", lambda: 2)
+        monkeypatch.setattr("lerobot_cil.runtime.machine.available_cores", lambda: 2)
 
     return use
 

@@ -16,7 +16,7 @@ SCRIPT = textwrap.dedent(
     import os, sys, time
     from pathlib import Path
 
-    from lerobot_cil.processes import worker_pool
+    from lerobot_cil.runtime.processes import worker_pool
 
     def _nothing():
         pass

@@ -11,12 +11,18 @@ import pytest
 
 pytest.importorskip("panda3d")
 
-from lerobot_cil import reproduce
-from lerobot_cil.recipes import collect_specs, dataset_of, recipe
-from lerobot_cil.reproduce_report import PAPER, aggregate, mcnemar_exact, paired_claims, wilson_interval
+from lerobot_cil.experiments import reproduce
+from lerobot_cil.experiments.recipes import collect_specs, dataset_of, recipe
+from lerobot_cil.experiments.reproduce_report import (
+    PAPER,
+    aggregate,
+    mcnemar_exact,
+    paired_claims,
+    wilson_interval,
+)
 from lerobot_cil.sim.env import CilTownEnv
 from lerobot_cil.sim.world import GOAL_COLUMNS, goal_in_car_frame
-from lerobot_cil.train_log import parse_loss_line, run_marker, training_curve
+from lerobot_cil.training.train_log import parse_loss_line, run_marker, training_curve
 
 RECIPES = Path(__file__).resolve().parent.parent / "recipes"
 
@@ -284,7 +290,7 @@ def test_paired_claims_compare_the_same_episodes(tmp_path):
 
 
 def test_the_pose_level_test_counts_a_pose_once_whatever_its_weathers():
-    from lerobot_cil.reproduce_report import sign_test_by_pose
+    from lerobot_cil.experiments.reproduce_report import sign_test_by_pose
 
     weathers = ("clear_noon", "overcast", "wet_dark", "sunset")
     # Pose 0: a completes it under 4 weathers, b under 1; pose 1: both under 2 (a tie, dropped);
@@ -532,7 +538,7 @@ def test_profile_policy_overrides_name_fields_of_every_rows_policy(profile, tmp_
 
 @pytest.mark.parametrize("profile", sorted(reproduce.PROFILES))
 def test_every_row_of_a_profile_shares_data_steps_and_routes(profile, tmp_path):
-    from lerobot_cil.reproduce import TOWNS, benchmark_settings, collect_argv, fresh_train_command
+    from lerobot_cil.experiments.reproduce import TOWNS, benchmark_settings, collect_argv, fresh_train_command
 
     p = reproduce.PROFILES[profile]
     # Data: every row's dataset is collected with the same flags, but for the row's own change
@@ -571,7 +577,7 @@ def test_the_standard_profile_has_the_episodes_for_a_10_point_interval():
     # A 95 % Wilson interval no wider than +-10 points at any success rate (widest at 50 %) needs
     # about 96 episodes per row and town; the standard profile drives at least that many, with
     # straight, one-turn and navigation routes, under training and held-out weathers.
-    from lerobot_cil.reproduce import TOWNS
+    from lerobot_cil.experiments.reproduce import TOWNS
     from lerobot_cil.sim.weather import weather_names
 
     p = reproduce.PROFILES["standard"]

@@ -9,8 +9,8 @@ import pandas as pd
 import pytest
 
 from lerobot_cil.contract import ACTION_KEY, INTERVENTION_COLUMN, STATE_KEY
-from lerobot_cil.drive_report import report
-from lerobot_cil.reproduce import shorten
+from lerobot_cil.experiments.drive_report import report
+from lerobot_cil.experiments.reproduce import shorten
 from lerobot_cil.sim.collect import CollectSettings, collect
 from lerobot_cil.sim.dagger import TakeoverRule, collect_corrections
 
@@ -127,7 +127,7 @@ def test_one_round_fine_tunes_on_the_union_with_lerobot_train(base_dataset, tmp_
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from test_lerobot_train import lerobot_train
 
-    from lerobot_cil import dagger_round
+    from lerobot_cil.experiments import dagger_round
 
     lerobot_train(
         "--policy.type=cil_branched",

@@ -22,7 +22,7 @@ pytest.importorskip(
 from helpers import tmpfs
 
 from lerobot_cil.contract import CAMERA_NAMES
-from lerobot_cil.drive_report import report
+from lerobot_cil.experiments.drive_report import report
 from lerobot_cil.recording.durable import SAVE_JOURNAL_ENV
 from lerobot_cil.recording.power_cut import journal, load_episodes
 from lerobot_cil.truck.fake_autopilot import FakeRover
@@ -263,7 +263,7 @@ def test_rollout_takeover_frames_become_the_drivers_corrections(truck, recorded,
     from lerobot.datasets.aggregate import aggregate_datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_cil.synthetic import write_command_following_dataset
+    from lerobot_cil.experiments.synthetic import write_command_following_dataset
     from lerobot_cil.truck.corrections import relabel
     from lerobot_cil.truck.traxxas import STICK_COLUMNS, TAKEOVER_COLUMN
 

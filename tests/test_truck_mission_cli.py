@@ -16,7 +16,7 @@ pytest.importorskip(
 from test_truck_cli import ENV, cli, rollout_command, untrained_policy
 
 from lerobot_cil.contract import CAMERA_NAMES, COMMAND_SOURCES, FOLLOW, RIGHT
-from lerobot_cil.drive_report import main as drive_report
+from lerobot_cil.experiments.drive_report import main as drive_report
 from lerobot_cil.truck.fake_autopilot import FakeRover
 from lerobot_cil.truck.frame_server import FrameServer, pattern_source
 from lerobot_cil.truck.mission import LocalFrame, mission_from_waypoints, write_waypoints_file

@@ -50,8 +50,8 @@ def write_checkpoint(path: Path) -> None:
 
     import lerobot_cil  # noqa: F401  (registers the CIL policy types)
     from lerobot_cil.benchmarks.throughput import quiet_libraries
+    from lerobot_cil.experiments.synthetic import write_command_following_dataset
     from lerobot_cil.policies import BranchedCILConfig
-    from lerobot_cil.synthetic import write_command_following_dataset
 
     with quiet_libraries():
         dataset = write_command_following_dataset(

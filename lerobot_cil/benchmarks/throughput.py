@@ -17,7 +17,7 @@ Sections (``--sections``, any of them):
   workers on a 3-camera dataset, for video storage (torchcodec and PyAV decoding) and image storage.
 
 Training and torch inference run once per ``--dtypes`` entry (the policy's ``dtype``: float32, or
-bfloat16 autocast). The datasets are generated with ``lerobot_cil.synthetic`` in a temporary folder
+bfloat16 autocast). The datasets are generated with ``lerobot_cil.experiments.synthetic`` in a temporary folder
 (or ``--root``, where they are kept and reused).
 
 Figures only mean something on an otherwise idle machine: while another process keeps the same
@@ -48,8 +48,8 @@ from tqdm import tqdm
 
 from lerobot_cil.cli import bool_flag
 from lerobot_cil.contract import CAMERA_NAMES, STATE_KEY
-from lerobot_cil.machine import available_cores
 from lerobot_cil.policies.precision import cpu_has_fast_bfloat16, cpu_model_and_flags, peak_flops
+from lerobot_cil.runtime.machine import available_cores
 
 logger = logging.getLogger(__name__)
 
@@ -265,7 +265,7 @@ def quiet_libraries() -> Iterator[None]:
 
 def prepare_dataset(root: Path, storage: str, options: ThroughputOptions) -> Path:
     """The 3-camera synthetic dataset in `storage` ("video" or "image") under `root`, written once."""
-    from lerobot_cil.synthetic import write_command_following_dataset
+    from lerobot_cil.experiments.synthetic import write_command_following_dataset
 
     path = root / storage
     if (path / "meta" / "info.json").exists():

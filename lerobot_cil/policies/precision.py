@@ -82,7 +82,7 @@ def peak_flops(device: str | torch.device, dtype: str) -> tuple[float | None, st
     where the clock is unknown): cores x clock x FLOPs per cycle and core of its best unit."""
     if torch.device(device).type != "cpu":
         return None, "no peak derived for this device"
-    from lerobot_cil.machine import available_cores
+    from lerobot_cil.runtime.machine import available_cores
 
     flags = cpu_model_and_flags()[1]
     units = ("amx_bf16", "avx512_bf16", "avx512f", "avx2") if dtype == "bfloat16" else ("avx512f", "avx2")

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_cil.machine import available_cores
-from lerobot_cil.processes import set_torch_threads, threads_per_worker, worker_pool
+from lerobot_cil.runtime.machine import available_cores
+from lerobot_cil.runtime.processes import set_torch_threads, threads_per_worker, worker_pool
 from lerobot_cil.sim.infractions import INFRACTION_NAMES
 from lerobot_cil.sim.planner import Route
 from lerobot_cil.sim.tasks import TASKS, pose_set, task_poses, task_traffic

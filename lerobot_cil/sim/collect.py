@@ -42,8 +42,8 @@ from lerobot_cil.contract import (
 )
 from lerobot_cil.dataset import contract_features, create_dataset
 from lerobot_cil.noise import TriangularNoiseConfig, TriangularSteeringNoise
-from lerobot_cil.processes import die_with_parent, sigterm_unwinds, unwind_on_sigterm
 from lerobot_cil.recording.atomic import write_json_atomic
+from lerobot_cil.runtime.processes import die_with_parent, sigterm_unwinds, unwind_on_sigterm
 from lerobot_cil.sim.agents import ExpertAgent
 from lerobot_cil.sim.tasks import junction_route, random_route, task_traffic
 from lerobot_cil.sim.town import TOWNS, make_town

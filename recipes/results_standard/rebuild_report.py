@@ -6,8 +6,8 @@ final losses from the run's own first results.json, are the originals."""
 import json
 from pathlib import Path
 
-from lerobot_cil import reproduce
-from lerobot_cil import reproduce_report as rr
+from lerobot_cil.experiments import reproduce
+from lerobot_cil.experiments import reproduce_report as rr
 
 out = Path("outputs/reproduce_standard")
 original = json.loads(Path(__file__).with_name("first_report_results.json").read_text())

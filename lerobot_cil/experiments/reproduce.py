@@ -65,13 +65,13 @@ from typing import Any
 
 from tqdm import tqdm
 
-from lerobot_cil.lerobot_train import lerobot_train_script
-from lerobot_cil.machine import available_cores
-from lerobot_cil.processes import set_torch_threads, threads_per_worker, worker_pool
-from lerobot_cil.recipes import RECIPES, dataset_of, recipe
-from lerobot_cil.train_log import next_logged_step, parse_loss_line, run_marker
+from lerobot_cil.experiments.recipes import RECIPES, dataset_of, recipe
+from lerobot_cil.runtime.machine import available_cores
+from lerobot_cil.runtime.processes import set_torch_threads, threads_per_worker, worker_pool
+from lerobot_cil.training.lerobot_train import lerobot_train_script
+from lerobot_cil.training.train_log import next_logged_step, parse_loss_line, run_marker
 
-log = logging.getLogger("lerobot_cil.reproduce")
+log = logging.getLogger("lerobot_cil.experiments.reproduce")
 
 # The rows of the paper's Table 1, in its order; each has recipes/<row>.json.
 ROWS = (
@@ -543,7 +543,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_cil.reproduce_report import write_report
+    from lerobot_cil.experiments.reproduce_report import write_report
 
     args = parse_args(argv)
     show_progress_log()

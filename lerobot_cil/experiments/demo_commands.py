@@ -1,6 +1,6 @@
 """Command following in seconds: generate -> train with stock `lerobot-train` -> obey.
 
-1. Writes the synthetic command-following dataset (`lerobot_cil.synthetic`) as a LeRobot dataset.
+1. Writes the synthetic command-following dataset (`lerobot_cil.experiments.synthetic`) as a LeRobot dataset.
 2. Trains `cil_branched`, and for comparison a non-conditional `cil_command_input`, with the stock
    `lerobot-train` console script in a subprocess.
 3. Loads both checkpoints and drives held-out frames with every command: prints a table, writes
@@ -17,13 +17,13 @@ import torch
 
 from lerobot_cil.cli import add_bool_flag
 from lerobot_cil.contract import COMMAND_NAMES
-from lerobot_cil.lerobot_train import run_lerobot_train, short_run_command
-from lerobot_cil.synthetic import (
+from lerobot_cil.experiments.synthetic import (
     expert_action,
     observation_batch,
     random_scenes,
     write_command_following_dataset,
 )
+from lerobot_cil.training.lerobot_train import run_lerobot_train, short_run_command
 
 REPO_ID = "local/cil_synthetic"
 MODELS = {
@@ -92,7 +92,7 @@ def plot(results: dict[str, dict[str, dict[str, float]]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lerobot_cil.synthetic import Scene, render
+    from lerobot_cil.experiments.synthetic import Scene, render
 
     fig, (ax_frames, ax_bars) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [1, 1.4]})
     strip = np.concatenate([render(Scene(0.2, c, 4.0, 0)) for c in range(len(COMMAND_NAMES))], axis=0)

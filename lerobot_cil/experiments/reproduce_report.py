@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_cil.recipes import dataset_of, recipe
-from lerobot_cil.train_log import training_curve
+from lerobot_cil.experiments.recipes import dataset_of, recipe
+from lerobot_cil.training.train_log import training_curve
 
 # The paper's Table 1 (Codevilla et al., ICRA 2018): success rate % in Town 1 / Town 2, then
 # km per infraction in Town 1 / Town 2. CARLA, 50 start-goal pairs at least 1 km apart per town.

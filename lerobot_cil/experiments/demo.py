@@ -21,10 +21,10 @@ from pathlib import Path
 
 from lerobot_cil.cli import add_bool_flag
 from lerobot_cil.dataset import stores_video
-from lerobot_cil.lerobot_train import run_lerobot_train, short_run_command
-from lerobot_cil.machine import available_cores
-from lerobot_cil.reproduce import SHORT_RUN_DROPOUT
+from lerobot_cil.experiments.reproduce import SHORT_RUN_DROPOUT
+from lerobot_cil.runtime.machine import available_cores
 from lerobot_cil.sim.weather import TEST_WEATHERS, TRAIN_WEATHERS
+from lerobot_cil.training.lerobot_train import run_lerobot_train, short_run_command
 
 REPO_ID = "local/cil_demo_town1"
 

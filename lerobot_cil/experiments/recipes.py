@@ -4,7 +4,7 @@
 import json
 from pathlib import Path
 
-RECIPES = Path(__file__).resolve().parent.parent / "recipes"
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
 
 def collect_specs() -> dict[str, dict]:

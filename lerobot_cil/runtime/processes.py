@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 
-from lerobot_cil.machine import available_cores
+from lerobot_cil.runtime.machine import available_cores
 
 _PR_SET_PDEATHSIG = 1  # prctl(2)
 

@@ -20,8 +20,8 @@ import json
 import shutil
 from pathlib import Path
 
-from lerobot_cil.lerobot_train import run_lerobot_train, short_run_command
 from lerobot_cil.sim.dagger import TakeoverRule, collect_corrections
+from lerobot_cil.training.lerobot_train import run_lerobot_train, short_run_command
 
 CORRECTIONS_REPO = "local/cil_corrections"
 UNION_REPO = "local/cil_dagger_union"
