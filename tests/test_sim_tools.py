@@ -474,3 +474,27 @@ def test_collect_with_workers_makes_the_same_dataset(tmp_path):
         key = f"observation.images.{camera}"
         for i in range(len(one)):
             assert (one[i][key] - two[i][key]).abs().mean() < 1 / 255, (camera, i)
+
+
+def test_the_rotated_weather_plan_drives_every_pose_once_per_split():
+    """`weather_plan="rotated"`: the same poses as CoRL2017's plan, each under one training and one
+    held-out weather, the weathers in turn, every weather used; navigation_dynamic's poses keep
+    their navigation pose's weathers."""
+    from lerobot_cil.sim.town import make_town
+    from lerobot_cil.sim.weather import TEST_WEATHERS, TRAIN_WEATHERS
+
+    town = make_town("town1")
+    tasks = ("straight", "navigation", "navigation_dynamic")
+    full = benchmark.benchmark_plan(town, tasks, 4, 0, ("train", "test"))
+    rotated = benchmark.benchmark_plan(town, tasks, 4, 0, ("train", "test"), weather_plan="rotated")
+    assert len(rotated) == 3 * 4 * 2 and len(full) == 3 * 4 * 6
+    assert {(e.task, e.route_id) for e in rotated} == {(e.task, e.route_id) for e in full}
+    for task in tasks:
+        mine = [e for e in rotated if e.task == task]
+        for split, names in (("train", TRAIN_WEATHERS), ("test", TEST_WEATHERS)):
+            ws = [e.weather for e in mine if e.split == split]
+            assert len(ws) == 4 and set(ws) == set(names)
+    weathers = {(e.route_id, e.split): e.weather for e in rotated if e.task == "navigation"}
+    assert weathers == {(e.route_id, e.split): e.weather for e in rotated if e.task == "navigation_dynamic"}
+    with pytest.raises(ValueError, match="weather_plan"):
+        benchmark.benchmark_plan(town, tasks, 4, 0, ("train",), weather_plan="some")

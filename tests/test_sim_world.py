@@ -467,3 +467,55 @@ def test_weather_names_read_splits_names_and_comma_lists():
         weather_names("train,drizzle")
     with pytest.raises(ValueError, match="no weather"):
         weather_names(" , ")
+
+
+def _into_the_kerb(end_when_blocked_s):
+    """A car on a straight route steered hard right at full throttle: it runs onto the sidewalk
+    and into what stands there, and keeps pushing."""
+    town = make_town("town1")
+    route = task_route(town, "straight", np.random.default_rng(3))
+    sim = Simulation(town, route, end_when_blocked_s=end_when_blocked_s)
+    while not (result := sim.step(-1.0, 1.0)).done:
+        pass
+    return sim, result
+
+
+def test_a_car_pushing_against_a_wall_is_blocked_and_its_stall_is_recorded():
+    sim, result = _into_the_kerb(None)
+    assert result.end == "timeout" and sim.counter.counts["collision_static"] >= 1
+    # One spell of standing still after the collision, lasting to the timeout.
+    assert len(sim.stalls.stalls) == 1
+    start, length = sim.stalls.stalls[0]
+    assert length >= 3.0 and abs(start + length - sim.time) < 1e-6
+    blocked, ended = _into_the_kerb(5.0)
+    assert ended.end == "blocked" and not ended.success and ended.done
+    assert abs(blocked.time - (start + 5.0)) < 0.15  # the same spell, cut at 5 s
+    assert blocked.stalls.stalls == [[start, 5.0]] or abs(blocked.stalls.stalls[0][1] - 5.0) < 0.15
+
+
+def test_standing_still_without_a_collision_is_not_blocked():
+    """Waiting (at a junction, behind a car) is not being blocked: only a stop a collision caused
+    counts."""
+    town = make_town("town1")
+    route = task_route(town, "straight", np.random.default_rng(3))
+    sim = Simulation(town, route, end_when_blocked_s=2.0, time_limit=6.0)
+    while not (result := sim.step(0.0, 0.0)).done:
+        pass
+    assert result.end == "timeout" and sim.stalls.stalls == []
+
+
+def test_outcome_changes_counts_the_successes_a_rule_would_have_failed():
+    from lerobot_cil.sim.blocked import outcome_changes
+
+    episodes = [
+        {"success": True, "time_s": 40.0, "stalls": [[10.0, 12.0]]},  # drove out after 12 s
+        {"success": False, "time_s": 60.0, "stalls": [[20.0, 40.0]]},
+        {"success": False, "time_s": 60.0, "stalls": []},
+    ]
+    assert outcome_changes(episodes, 15.0) == {
+        "blocked_s": 15.0,
+        "outcomes_changed": 0,
+        "failures_ended": 1,
+        "seconds_saved": 25.0,
+    }
+    assert outcome_changes(episodes, 10.0)["outcomes_changed"] == 1

@@ -9,7 +9,10 @@ navigation with dynamic obstacles on the navigation poses (see `tasks.py` for th
 `--episodes_per_task` start-goal poses per task, fixed by `--seed` and the same for every agent;
 every pose is driven under every weather of each split (training: 4 weathers; test: the 2 held
 out), with the same traffic. An episode succeeds when the car gets within 2 m of the goal before
-the timeout (route length at 10 km/h plus 10 s); leaving the map ends it as a failure. Reported:
+the timeout (route length at 10 km/h plus 10 s); leaving the map ends it as a failure, and so,
+with `--end_when_blocked_s=S`, does standing still for S seconds after a collision (every record
+lists such `stalls` either way, so the rule can be checked against outcomes). `--weather_plan=
+rotated` drives each pose under one weather of each split instead of all of them. Reported:
 success % per task, per weather and pooled, and km driven per infraction (collision with a
 vehicle / pedestrian / static object, opposite lane, sidewalk), counted as onsets with 1 s of
 hysteresis; as a table, a JSON file (one record per episode) and a top-down map of the routes.
@@ -99,6 +102,11 @@ class Episode:
 
 
 POSE_SETS = ("benchmark", "validation")
+# all: every pose under every weather of each split (CoRL2017's protocol); rotated: every pose
+# under one weather of each split, the weathers taken in turn from pose to pose, so that a
+# benchmark of the same cost drives many more places (outcomes depend on the pose far more than
+# on the weather: most poses of a run are all-or-nothing across their weathers).
+WEATHER_PLANS = ("all", "rotated")
 # The most poses per set any reproduction benchmarks (the `full` profile's 50): validation poses
 # are drawn apart from the first this many benchmark poses of the same seed (or all there are),
 # which include every benchmark of up to that many poses (the draws come in the same order).
@@ -140,12 +148,16 @@ def benchmark_plan(
     seed: int,
     splits: tuple[str, ...],
     poses: str = "benchmark",
+    weather_plan: str = "all",
 ) -> list[EpisodeSpec]:
     """Every episode of the benchmark, or of the validation (`poses`). In the benchmark, as in
     CoRL2017, every pose is driven under every weather, the weathers the outer loop, and
-    navigation_dynamic reuses the navigation poses. In the validation every pose is driven once,
+    navigation_dynamic reuses the navigation poses; `weather_plan="rotated"` drives each pose once
+    under each split instead (`WEATHER_PLANS`). In the validation every pose is driven once,
     under the weathers in turn: as many poses as a benchmark of the same cost has episodes,
     because what a model choice needs is many places, not one place under many skies."""
+    if weather_plan not in WEATHER_PLANS:
+        raise ValueError(f"weather_plan must be one of {', '.join(WEATHER_PLANS)}, got {weather_plan!r}")
     sets = task_pose_sets(town, tasks, episodes_per_task, seed, poses)
     # Each weather once, even if two entries name it ("train,clear_noon").
     weathers = list(dict.fromkeys(w for split in splits for w in weather_names(split)))
@@ -157,6 +169,18 @@ def benchmark_plan(
                 route_id = f"val-{pose_set(task)}-{k:03d}"
                 plan.append(EpisodeSpec(task, route, route_id, name, split_of(name), seed * 100_003 + k))
         return plan
+    if weather_plan == "rotated":
+        # A pose of navigation_dynamic has its navigation pose's weathers: the two tasks differ
+        # only by the traffic. Split by split, so a town's episodes of one split are contiguous.
+        for split in splits:
+            names = list(dict.fromkeys(weather_names(split)))
+            for task in tasks:
+                key = pose_set(task)
+                for k, route in enumerate(sets[key]):
+                    name = names[(k + TASKS.index(key)) % len(names)]
+                    seed_k = seed * 100_003 + k
+                    plan.append(EpisodeSpec(task, route, f"{key}-{k:03d}", name, split_of(name), seed_k))
+        return plan
     for weather_name in weathers:
         for task in tasks:
             for k, route in enumerate(sets[pose_set(task)]):
@@ -166,13 +190,29 @@ def benchmark_plan(
     return plan
 
 
-def run_episode(town: Town, spec: EpisodeSpec, agent, renderer=None, fps: int = 10) -> Episode:
-    """Drives one episode with `agent` (see agents.py); `renderer` only for agents with cameras."""
+def run_episode(
+    town: Town,
+    spec: EpisodeSpec,
+    agent,
+    renderer=None,
+    fps: int = 10,
+    end_when_blocked_s: float | None = None,
+) -> Episode:
+    """Drives one episode with `agent` (see agents.py); `renderer` only for agents with cameras.
+    `end_when_blocked_s`: end it, failed, once the car has stood still that long since a
+    collision (blocked.py); None: a stuck car waits for the timeout."""
     vehicles, pedestrians = task_traffic(town, spec.task)
     if renderer is not None:
         renderer.set_weather(weather(spec.weather))
     sim = Simulation(
-        town, spec.route, vehicles, seed=spec.seed, fps=fps, pedestrians=pedestrians, renderer=renderer
+        town,
+        spec.route,
+        vehicles,
+        seed=spec.seed,
+        fps=fps,
+        pedestrians=pedestrians,
+        renderer=renderer,
+        end_when_blocked_s=end_when_blocked_s,
     )
     agent.reset(sim)
     while True:
@@ -188,7 +228,7 @@ def run_episode(town: Town, spec: EpisodeSpec, agent, renderer=None, fps: int = 
         dict(sim.counter.counts),
         np.array(sim.trajectory),
         sim.replans,
-        {**sim.log.record(), "gave_way": sim.traffic.taken_from_ego},
+        {**sim.log.record(), "gave_way": sim.traffic.taken_from_ego, "stalls": sim.stalls.stalls},
     )
 
 
@@ -205,27 +245,38 @@ def benchmark(
     desc: str | None = None,
     workers: int = 1,
     poses: str = "benchmark",
+    weather_plan: str = "all",
+    end_when_blocked_s: float | None = None,
 ) -> list[Episode]:
     """Every episode of the plan, driven by `agent`, in plan order; `route_transform(town, route)`
-    may shorten the routes (the tiny reproduction profile). With `workers` > 1 the episodes are
+    may shorten the routes (the tiny reproduction profile); `weather_plan` as `benchmark_plan`,
+    `end_when_blocked_s` as `run_episode`. With `workers` > 1 the episodes are
     shared out among that many processes, each with its own copy of the agent (built from
     `agent.recipe`), its own renderer and its share of the cores: an episode depends only on its
     spec and the agent, so the expert's records are the same for any number of workers."""
     from dataclasses import replace
 
     town = make_town(town_name, **(town_overrides or {}))
-    plan = benchmark_plan(town, tasks, episodes_per_task, seed, splits, poses)
+    plan = benchmark_plan(town, tasks, episodes_per_task, seed, splits, poses, weather_plan)
     if route_transform is not None:
         plan = [replace(spec, route=route_transform(town, spec.route)) for spec in plan]
     bar = tqdm(total=len(plan), desc=desc or f"Benchmark {town_name}", unit="episode")
     try:
         if workers > 1 and len(plan) > 1:
-            return _in_workers(min(workers, len(plan)), town_name, town_overrides, agent, fps, plan, bar)
+            return _in_workers(
+                min(workers, len(plan)),
+                town_name,
+                town_overrides,
+                agent,
+                (fps, end_when_blocked_s),
+                plan,
+                bar,
+            )
         renderer = _renderer(town, agent)
         try:
             episodes = []
             for spec in plan:
-                episodes.append(run_episode(town, spec, agent, renderer, fps))
+                episodes.append(run_episode(town, spec, agent, renderer, fps, end_when_blocked_s))
                 bar.update()
             return episodes
         finally:
@@ -243,12 +294,14 @@ def _renderer(town: Town, agent):
     return TownRenderer(town, tuple(agent.cameras))
 
 
-_worker: dict = {}  # in a benchmark worker process: its town, agent, renderer and fps
+_worker: dict = {}  # in a benchmark worker process: its town, agent, renderer and episode settings
 
 
-def _start_worker(threads: int, town_name: str, town_overrides: dict | None, recipe: tuple, fps: int) -> None:
+def _start_worker(
+    threads: int, town_name: str, town_overrides: dict | None, recipe: tuple, episode: tuple
+) -> None:
     set_torch_threads(threads)  # before the agent is built: onnxruntime takes torch's thread count
-    _worker.update(town_name=town_name, town_overrides=town_overrides, recipe=recipe, fps=fps)
+    _worker.update(town_name=town_name, town_overrides=town_overrides, recipe=recipe, episode=episode)
 
 
 def _worker_episode(spec: EpisodeSpec) -> Episode:
@@ -258,10 +311,11 @@ def _worker_episode(spec: EpisodeSpec) -> Episode:
         w["town"] = make_town(w["town_name"], **(w["town_overrides"] or {}))
         w["agent"] = build(*args)
         w["renderer"] = _renderer(w["town"], w["agent"])
-    return run_episode(w["town"], spec, w["agent"], w["renderer"], w["fps"])
+    return run_episode(w["town"], spec, w["agent"], w["renderer"], *w["episode"])
 
 
-def _in_workers(workers, town_name, town_overrides, agent, fps, plan, bar) -> list[Episode]:
+def _in_workers(workers, town_name, town_overrides, agent, episode, plan, bar) -> list[Episode]:
+    """`episode`: run_episode's (fps, end_when_blocked_s)."""
     from concurrent.futures import as_completed
     from concurrent.futures.process import BrokenProcessPool
 
@@ -272,7 +326,7 @@ def _in_workers(workers, town_name, town_overrides, agent, fps, plan, bar) -> li
         )
     if workers > available_cores():
         log.warning("benchmark: %d workers on %d cores; they will take turns", workers, available_cores())
-    initargs = (threads_per_worker(workers), town_name, town_overrides, recipe, fps)
+    initargs = (threads_per_worker(workers), town_name, town_overrides, recipe, episode)
     try:
         with worker_pool(workers, _start_worker, initargs) as pool:
             futures = [pool.submit(_worker_episode, spec) for spec in plan]
@@ -388,17 +442,20 @@ def draw_map(town: Town, episodes: list[Episode], path: Path) -> None:
     save_png(mosaic, path)
 
 
-def write_results(output: Path, town: Town, settings: dict, episodes: list[Episode]) -> dict:
+def write_results(
+    output: Path, town: Town, settings: dict, episodes: list[Episode], episode_fields: dict | None = None
+) -> dict:
     """The results JSON (written whole or not at all) and the map next to it (OUTPUT with .png).
     `settings`: everything that decides the numbers, kept under "settings" so that a resumed
-    run can tell whether these results still answer its question."""
+    run can tell whether these results still answer its question; `episode_fields`: added to
+    every episode's record."""
     output.parent.mkdir(parents=True, exist_ok=True)
     map_path = output.with_suffix(".png")
     result = {
         "settings": settings,
         "results": summarize(episodes),
         "map": str(map_path),
-        "episodes": [e.record() for e in episodes],
+        "episodes": [{**e.record(), **(episode_fields or {})} for e in episodes],
     }
     draw_map(town, episodes, map_path)
     partial = output.with_name(f"{output.name}.{os.getpid()}.partial")
@@ -421,9 +478,13 @@ def run(
     desc: str | None = None,
     workers: int = 1,
     poses: str = "benchmark",
+    weather_plan: str = "all",
+    end_when_blocked_s: float | None = None,
+    episode_fields: dict | None = None,
 ) -> dict:
     """Benchmarks `agent` (in `workers` processes) and writes OUTPUT (JSON) and its map: what
-    `lerobot-cil benchmark` and `lerobot-cil reproduce` both do."""
+    `lerobot-cil benchmark` and `lerobot-cil reproduce` both do. `episode_fields` go into every
+    episode record (reproduce: the training seed and the checkpoint's validation score)."""
     settings = {
         "town": town_name,
         "agent": agent.name,
@@ -433,6 +494,8 @@ def run(
         "tasks": list(tasks),
         "weathers": list(splits),
         "fps": fps,
+        "weather_plan": weather_plan,
+        "end_when_blocked_s": end_when_blocked_s,
         "simulator_version": SIMULATOR_VERSION,
         **agent.settings,
         **(extra_settings or {}),
@@ -450,8 +513,10 @@ def run(
         desc,
         workers,
         poses,
+        weather_plan,
+        end_when_blocked_s,
     )
-    return write_results(output, make_town(town_name), settings, episodes)
+    return write_results(output, make_town(town_name), settings, episodes, episode_fields)
 
 
 # The policy config's inference_dtype values (auto: float32 on a CPU, the training precision on a
@@ -524,6 +589,12 @@ class BenchmarkConfig:
     # benchmark: the test poses; validation: others, none the same as a benchmark pose of this seed,
     # each driven once under the weathers in turn (make model choices on these).
     poses: str = "benchmark"
+    # all: every pose under every weather of each split (CoRL2017); rotated: every pose under one
+    # weather of each split, taken in turn from pose to pose (more places for the same cost).
+    weather_plan: str = "all"
+    # End an episode, failed, once the car has stood still (within 1 m) this many seconds since a
+    # collision, as the CARLA leaderboard's "agent blocked"; 0: only the timeout ends it.
+    end_when_blocked_s: float = 0.0
     # Processes that drive episodes at once, each with its share of the cores (e.g. one per core).
     workers: int = 1
     # The results JSON; the map goes next to it (.png).
@@ -546,6 +617,12 @@ class BenchmarkConfig:
         bad = [t for t in self.task_list if t not in TASKS]
         if bad or not self.task_list:
             raise ValueError(f"unknown --tasks {bad}; choose from {', '.join(TASKS)}")
+        if self.weather_plan not in WEATHER_PLANS:
+            raise ValueError(
+                f"unknown --weather_plan={self.weather_plan}; choose from {', '.join(WEATHER_PLANS)}"
+            )
+        if self.end_when_blocked_s < 0:
+            raise ValueError(f"--end_when_blocked_s must be >= 0 (0: off), got {self.end_when_blocked_s}")
         if self.poses not in POSE_SETS:
             raise ValueError(f"unknown --poses={self.poses}; choose from {', '.join(POSE_SETS)}")
         if self.policy.path and not (Path(self.policy.path) / "config.json").is_file():
@@ -584,6 +661,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg.task_list,
         workers=cfg.workers,
         poses=cfg.poses,
+        weather_plan=cfg.weather_plan,
+        end_when_blocked_s=cfg.end_when_blocked_s or None,
     )
     print(table(result["results"]))
     print(f"results: {output}  map: {result['map']}")

@@ -15,6 +15,7 @@ import numpy as np
 
 from lerobot_cil.contract import COMMAND_COLUMN, HEADING_COLUMN, SPEED_COLUMN
 from lerobot_cil.sim import kernels
+from lerobot_cil.sim.blocked import StallWatch
 from lerobot_cil.sim.collisions import BodyCollider
 from lerobot_cil.sim.episode_log import EpisodeLog
 from lerobot_cil.sim.infractions import InfractionCounter, Infractions, check
@@ -64,18 +65,21 @@ class StepResult:
     timed_out: bool
     off_map: bool  # the car left the mapped town: the episode ends, failed
     distance: float  # metres driven this step
+    blocked: bool = False  # still since a collision for `end_when_blocked_s`: ends it, failed
 
     @property
     def done(self) -> bool:
-        return self.success or self.timed_out or self.off_map
+        return self.success or self.timed_out or self.off_map or self.blocked
 
     @property
     def end(self) -> str | None:
-        """Why the episode ended: goal, timeout or off_map (None while it goes on)."""
+        """Why the episode ended: goal, timeout, off_map or blocked (None while it goes on)."""
         if self.success:
             return "goal"
         if self.off_map:
             return "off_map"
+        if self.blocked:
+            return "blocked"
         return "timeout" if self.timed_out else None
 
 
@@ -89,6 +93,9 @@ class Simulation:
     fps: int = 10
     time_limit: float | None = None  # seconds; default: the CoRL2017 timeout of the route
     renderer: object | None = None  # a TownRenderer with its weather set: frames after every step
+    # End the episode, failed, once the car has stood still this long since a collision (blocked.py);
+    # None: only the timeout ends a stuck car's episode.
+    end_when_blocked_s: float | None = None
     ego: Vehicle = field(init=False)
     traffic: Traffic = field(init=False)
     # The command from elsewhere than the planner (a mission: sim/mission.py), set every step by
@@ -117,6 +124,7 @@ class Simulation:
         self.goal = self.route.goal.copy()  # stays put when the planner replans
         self.replans = 0
         self.counter = InfractionCounter(self.dt)
+        self.stalls = StallWatch(float(start[0]), float(start[1]))
         self._heading_yaw: float | None = None  # see `_ego_heading`
         self.log = EpisodeLog(self.town)
         self.log.update(self.ego.state.position, self._ego_heading(), self.command, self.walkers.positions())
@@ -255,8 +263,12 @@ class Simulation:
         self.log.update(position, self._ego_heading(), self.command, self.walkers.positions())
         success = self.distance_to_goal() <= SUCCESS_RADIUS
         timed_out = (not success) and self.time >= self.time_limit
+        still = self.stalls.update(self.time, x, y, onsets)
+        blocked = (
+            not success and self.end_when_blocked_s is not None and still >= self.end_when_blocked_s - 1e-9
+        )
         self._render()
-        return StepResult(infractions, onsets, success, timed_out, off_map and not success, moved)
+        return StepResult(infractions, onsets, success, timed_out, off_map and not success, moved, blocked)
 
     def _render(self) -> None:
         if self.renderer is None:
