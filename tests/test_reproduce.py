@@ -290,6 +290,52 @@ def test_paired_claims_compare_the_same_episodes(tmp_path):
     assert not claims["no augmentation < branched, in town2"]["supported"]
 
 
+def test_a_claim_with_seeds_averages_them_per_pose_and_reports_each(tmp_path):
+    """Three seeds of branched against three of command input: a pose counts once, each row's
+    successes there averaged over its seeds; the episode test pairs the seeds in order."""
+
+    def write(agent, successes):
+        for town in ("town1", "town2"):
+            episodes = [
+                {
+                    "task": "straight",
+                    "route_id": f"straight-{k:03d}",
+                    "weather": w,
+                    "split": split,
+                    "success": ok,
+                }
+                for k, ok in enumerate(successes)
+                for w, split in (("clear_noon", "train"), ("wet_sunset", "test"))
+            ]
+            path = tmp_path / "bench" / agent / f"{town}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"episodes": episodes}))
+
+    # 10 poses per town. Branched's seeds complete poses 0-5, 0-5 and 0-2; command input's 0-3,
+    # 0-3 and 0-9 (one lucky seed).
+    runs = (
+        "branched",
+        "branched_seed1",
+        "branched_seed2",
+        "command_input",
+        "command_input_seed1",
+        "command_input_seed2",
+    )
+    for run, n in zip(runs, (6, 6, 3, 4, 4, 10), strict=True):
+        write(run, [k < n for k in range(10)])
+    (claim,) = [c for c in paired_claims(tmp_path, runs) if c["claim"] == "branched > command input"]
+    assert claim["primary"] == "2" and claim["seeds"] == [3, 3] and claim["episodes"] == 40
+    assert claim["better_success_by_seed"] == [60.0, 60.0, 30.0]
+    assert claim["worse_success_by_seed"] == [40.0, 40.0, 100.0]
+    assert (claim["seed_pairs_ahead"], claim["seed_pairs"]) == (4, 9)
+    # Per pose and town, seeds averaged: 0-2 tie (1 against 1), 3 command input (2/3 against 1),
+    # 4-5 branched (2/3 against 1/3), 6-9 command input (0 against 1/3).
+    assert (claim["poses"], claim["poses_better"], claim["poses_worse"]) == (20, 4, 10)
+    assert claim["verdict"] == "not resolved" and not claim["supported_by_poses"]
+    # Episodes, seeds paired in order: (60 vs 40) twice, then (30 vs 100).
+    assert (claim["only_better"], claim["only_worse"]) == (2 * 2 * 2 * 2, 2 * 2 * 7)
+
+
 def test_the_pose_level_test_counts_a_pose_once_whatever_its_weathers():
     from lerobot_cil.experiments.reproduce_report import sign_test_by_pose
 
@@ -320,7 +366,9 @@ def test_tiny_profile_end_to_end(tiny_run):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     out = tiny_run
-    rows = reproduce.PROFILES["tiny"].rows
+    profile = reproduce.PROFILES["tiny"]
+    rows = profile.runs(profile.rows)  # branched twice (two training seeds), goal_conditional
+    assert rows == ("branched", "branched_seed1", "goal_conditional")
     for name in (
         "table.md",
         "results.json",
@@ -369,6 +417,19 @@ def test_tiny_profile_end_to_end(tiny_run):
         success = [c.strip() for c in line.split("|")[2:4]]
         assert all(c.endswith("%") and math.isfinite(float(c[:-1])) for c in success), line
     assert "| 88% / 64% |" in next(t for t in table if t.startswith("| Ours branched |"))
+    # The second seed: its own lerobot-train --seed, its fields in every episode, the seeds table.
+    for run, seed in (("branched", 1000), ("branched_seed1", 1001)):
+        config = reproduce.checkpoint_of(out / "train" / run) / "train_config.json"
+        assert json.loads(config.read_text())["seed"] == seed
+    for run, seed in (("branched", 1000), ("branched_seed1", 1001)):
+        choice = json.loads((out / "val" / run / "choice.json").read_text())
+        for e in json.loads((out / "bench" / run / "town2.json").read_text())["episodes"]:
+            assert (e["row"], e["training_seed"], e["checkpoint_step"]) == ("branched", seed, choice["step"])
+            score = choice["validation"][str(choice["step"])]
+            assert e["validation_success"] == score["success"] / score["episodes"]
+    assert results["seeds"]["branched"]["training_seeds"] == [1000, 1001]
+    assert any(t.startswith("| Ours branched (seed 2) |") for t in table)
+    assert any(t.startswith("| Ours branched | 1000, 1001 |") for t in table)
 
 
 def test_every_agent_of_a_run_drove_the_same_episodes(tiny_run):
@@ -385,7 +446,8 @@ def test_every_agent_of_a_run_drove_the_same_episodes(tiny_run):
     for town in ("town1", "town2"):
         reference, expert = episodes("expert", town)
         assert len(set(reference)) == len(reference) == 4
-        for row in reproduce.PROFILES["tiny"].rows:
+        profile = reproduce.PROFILES["tiny"]
+        for row in profile.runs(profile.rows):
             keys, settings = episodes(row, town)
             assert keys == reference, row
             assert {k for k in settings if settings[k] != expert.get(k)} == {
@@ -393,6 +455,7 @@ def test_every_agent_of_a_run_drove_the_same_episodes(tiny_run):
                 "model",
                 "dtype",
                 "backend",
+                "episode_fields",
             }
 
 
@@ -489,6 +552,10 @@ def test_a_changed_setting_reruns_only_what_it_changes(tiny_run, monkeypatch):
         "branched/000002.json",
         "branched/town1.json",
         "branched/town2.json",
+        "branched_seed1/000001.json",  # --rows=branched: every training seed of the row
+        "branched_seed1/000002.json",
+        "branched_seed1/town1.json",
+        "branched_seed1/town2.json",
         "expert/town1.json",
         "expert/town2.json",
     ]
@@ -611,3 +678,29 @@ def test_the_training_key_holds_no_absolute_path():
     assert reproduce.train_key("branched", p, {}) != reproduce.train_key(
         "shallow", p, {}
     )  # the recipe counts
+
+
+def test_the_standard_profile_benchmarks_many_poses_with_seeds_in_traffic():
+    """Issue 30's design: the two leading rows with 3 seeds, 30 poses per town each under one
+    training and one held-out weather, navigation in traffic on the navigation poses."""
+    from lerobot_cil.sim import benchmark
+    from lerobot_cil.sim.town import make_town
+
+    profile = reproduce.PROFILES["standard"]
+    runs = profile.runs(profile.rows)
+    assert len(runs) == 11 and {"command_input_seed2", "branched_seed2"} <= set(runs)
+    for town_name in reproduce.TOWNS:
+        town = make_town(town_name)
+        plan = benchmark.benchmark_plan(
+            town,
+            profile.tasks,
+            profile.episodes_per_task,
+            0,
+            profile.splits(town_name),
+            "benchmark",
+            profile.weather_plan,
+        )
+        assert len(plan) == 80 and len({e.route_id for e in plan}) == 30
+        assert {e.split for e in plan} == {"train", "test"} and "navigation_dynamic" in {e.task for e in plan}
+    settings = reproduce.benchmark_settings("town2", None, profile, 0, None)
+    assert settings["weather_plan"] == "rotated" and settings["end_when_blocked_s"] == 10.0

@@ -30,12 +30,14 @@ Profiles (sizes in `PROFILES`; the arithmetic behind `quick` is in the comment a
 - `quick`: a 2-core CPU in about an hour; far below the paper's scale (5 k frames, 900 steps of
   batch 32 with lighter dropout, 4 straight and 4 one-turn poses per town, each under the 4
   training weathers), so expect the ordering of the rows to be noisy.
-- `standard`: the experiment for a 2-core CPU (sized by the arithmetic above it;
-  recipes/RESULTS.md has the runs): 3 x 81 k frames of junction routes (at least 150 left,
-  straight and right traversals each), 1,500 steps of batch 32 per row, every 500th step's
-  checkpoint validated on 18 validation poses, 6 poses per task (straight, one_turn, navigation)
-  and town, each under all 6 weathers: 108 episodes per row and town, enough for per-town 95 %
-  intervals of at most +-9.3 points and paired tests of the paper's claims.
+- `standard`: the experiment for a 2-core CPU, about 3.3 hours (sized by the arithmetic above
+  it; recipes/RESULTS.md has the runs): 3 x 81 k frames of junction routes (at least 150 left,
+  straight and right traversals each), 1,500 steps of batch 32 per run, `branched` and
+  `command_input` with 3 training seeds each, every 500th step's checkpoint validated on 18
+  validation poses, 10 poses per task (straight, one_turn, navigation, navigation_dynamic) and
+  town, each under one training and one held-out weather: 80 episodes per run and town, 30 poses
+  per town for the pose-level tests of the paper's claims; a car stopped by a collision ends its
+  episode after 10 s.
 - `full`: the paper's scale, for a GPU machine: 3 x 72 k frames (the paper's 2 h at 10 fps: 60
   junction-route episodes of 1,200 frames, which such routes fill), 7 x 100 k steps of batch
   120, every 10 k-step checkpoint validated on 20 navigation poses with traffic, 50 navigation
@@ -65,7 +67,15 @@ from typing import Any, ClassVar
 from tqdm import tqdm
 
 from lerobot_cil.cli import comma_list, parse_config, required
-from lerobot_cil.experiments.recipes import RECIPES, dataset_of, recipe
+from lerobot_cil.experiments.recipes import (
+    RECIPES,
+    dataset_of,
+    recipe,
+    row_of,
+    run_names,
+    seed_index,
+    training_seed,
+)
 from lerobot_cil.runtime.machine import available_cores
 from lerobot_cil.runtime.processes import set_torch_threads, threads_per_worker, worker_pool
 from lerobot_cil.training.lerobot_train import lerobot_train_script
@@ -118,10 +128,22 @@ class Profile:
     # each once, under the training weathers in turn); the benchmark drives the best one
     validation_tasks: tuple[str, ...] = ("straight", "one_turn", "navigation")
     validation_poses: int = 6  # per task
+    # all: every benchmark pose under every weather of its splits; rotated: under one of each
+    # (sim/benchmark.py WEATHER_PLANS)
+    weather_plan: str = "all"
+    # End a validation or benchmark episode, failed, once the car has stood still this long after
+    # a collision (sim/blocked.py); None: stuck cars wait for the timeout.
+    end_when_blocked_s: float | None = None
+    # Rows trained with more than one training seed (row: seeds); every other row trains once.
+    training_seeds: dict[str, int] = field(default_factory=dict)
 
     def splits(self, town: str) -> tuple[str, ...]:
         """The weather splits a town is benchmarked under."""
         return self.town2_weathers if town == "town2" and self.town2_weathers else self.weathers
+
+    def runs(self, rows: tuple[str, ...]) -> tuple[str, ...]:
+        """The training runs of `rows`: one per row and training seed (recipes.run_names)."""
+        return run_names(rows, self.training_seeds)
 
 
 # `quick` (2-core CPU, well under an hour), by arithmetic from figures measured on a quiet 2-core
@@ -142,26 +164,34 @@ class Profile:
 #   4 poses each per town under the 4 training weathers (CoRL2017's protocol: every pose under
 #   every weather), 32 episodes per town: ~3 s each, 7 rows x 2 towns x 32 x 3 s = 22 min at worst;
 # total about an hour.
-# `standard` (a quiet 2-core CPU, under the 150-minute cap), from rates measured on this
-# project's 2-core Xeon (AMX-BF16) and, for the data, on a 2-core EPYC (AVX-512 BF16):
+# `standard` (a quiet 2-core CPU; about 3.3 hours, over the 150 minutes it was meant for: see
+# the last point), from rates measured on a quiet 2-core EPYC (AVX-512 BF16):
 # - data: 3 datasets x 270 junction-route episodes x <= 300 frames (81 k frames each): the first
 #   size with at least 150 traversals of each of left, straight and right (182 / 209 / 177 at
 #   seed 0; 48 random routes held 26 / 30 / 49), written as PNG frames: lerobot-train at batch
 #   32 read them at ~160 samples/s against ~60 from AV1 video through PyAV (no system FFmpeg),
-#   side by side on the same 1,761 frames; collection ~100 frames/s in two processes: 12.5-13.9
-#   min a dataset, ~42 min (the 48-episode datasets took 5.6 min in all);
-# - training: every row 1,500 steps of batch 32 (48 k samples, 0.6 passes), the same dropout as
-#   quick (chosen on quick's runs, before any standard benchmark), bfloat16 compiled: ~0.2 s a
-#   step plus ~40 s of start-up and compile per row: 7 x 340 s = 40 min;
-# - benchmark: straight, one_turn and navigation, 6 poses each per town under all 6 weathers
-#   (CoRL2017's four conditions: training / new town x training / held-out weathers): 108 episodes
-#   per row and town, a 95 % Wilson interval of at most +-9.3 points. A learned row drives ~1,600
-#   steps per pose and weather (navigation ~1,100 of them, ~330 m routes); 2 processes running
-#   the float32 graph in onnxruntime on one thread each went at ~280 steps/s (torch on 2 threads
-#   in one process: ~140), so 7 rows x 72 x 1,600 steps + the expert ~ 0.86 M steps ~ 51 min;
-# - validation: 3 checkpoints x 7 rows x 18 episodes, ~1.7 min a row measured: ~12 min;
-# total about 130-150 minutes (the 48-episode profile measured 93; branched alone, on a 2-core
-# EPYC with AVX-512 BF16: 28 min).
+#   side by side on the same 1,761 frames; collection 835 s a dataset in two processes: ~42 min;
+# - training: every run 1,500 steps of batch 32 (48 k samples, 0.6 passes), the same dropout as
+#   quick (chosen on quick's runs, before any standard benchmark), bfloat16 compiled: 457 s a run
+#   measured, start-up included. `branched` and `command_input` (the paper's leading comparison)
+#   train with 3 seeds each, the other rows once: 11 runs, ~84 min;
+# - validation: every 500th step's checkpoint of every run on 18 validation poses (the recipe of
+#   the driving work), 104 s a run measured: ~19 min;
+# - benchmark: straight, one_turn, navigation and navigation in traffic (the paper's column),
+#   10 poses each per town, each pose under one training and one held-out weather (rotated, so
+#   every weather is driven): 80 episodes per run and town, 30 poses per town where the CoRL2017
+#   plan of the same cost drives 13 (outcomes follow the pose, not the weather: 10-14 of the 18
+#   poses per town of the f767935 run were all-or-nothing across their 6 weathers). A learned
+#   policy drove ~340 steps/s in two onnxruntime processes, 48 simulated s an episode in town1
+#   and 82 in town2 (the demo checkpoint, validation poses, 145 episodes); a car stopped by a
+#   collision ends the episode after 10 s (`end_when_blocked_s`: on those episodes no outcome
+#   changed at 5 to 30 s, and 23 % of the simulated time was saved at 10 s): 12 runs x 80
+#   episodes x (48 + 82) s x 0.77 / 34 s a wall second ~ 47 min;
+# total ~195 min. The cap would need fewer runs (one seed per row: ~130 min) or shorter training
+# (the left turn is learned between steps 1,000 and 1,500: recipes/RESULTS.md); the seeds are
+# what the run is for, so the profile keeps them and runs in two sittings where a session is
+# shorter: `--rows=branched,command_input` (its data, 6 runs: ~100 min), then the other rows
+# (resumed by key, nothing retrained: ~100 min). The claims are fixed before either sitting.
 SHORT_RUN_DROPOUT = ("--policy.conv_dropout=0.0", "--policy.fc_dropout=0.3", "--policy.branch_dropout=0.3")
 PROFILES: dict[str, Profile] = {
     "tiny": Profile(
@@ -187,6 +217,8 @@ PROFILES: dict[str, Profile] = {
         # 2 fps is 28 steps, where a full straight route at 10 fps takes up to ~390.
         short_route_m=10.0,
         bench_fps=2,
+        end_when_blocked_s=5.0,
+        training_seeds={"branched": 2},  # a second seed, so that the seeded paths run too
     ),
     "quick": Profile(
         "quick",
@@ -222,9 +254,12 @@ PROFILES: dict[str, Profile] = {
         num_workers=2,
         log_freq=25,
         save_freq=500,  # a stopped row resumes from its last checkpoint
-        tasks=("straight", "one_turn", "navigation"),
+        tasks=("straight", "one_turn", "navigation", "navigation_dynamic"),
         weathers=("train", "test"),
-        episodes_per_task=6,
+        episodes_per_task=10,
+        weather_plan="rotated",
+        end_when_blocked_s=10.0,
+        training_seeds={"branched": 3, "command_input": 3},
         train_args=SHORT_RUN_DROPOUT,
         bench_backend="onnxruntime",
         collect_workers=2,
@@ -334,11 +369,13 @@ def trained_steps(run: Path) -> int:
         return 0
 
 
-def fresh_train_command(row: str, profile: Profile, data_root: Path, run: Path) -> list[str]:
-    """The stock `lerobot-train` command of a row: its recipe with the profile's sizes."""
+def fresh_train_command(name: str, profile: Profile, data_root: Path, run: Path) -> list[str]:
+    """The stock `lerobot-train` command of a training run: its row's recipe with the profile's
+    sizes, and for a row's second and later runs their own training seed."""
+    seed = [f"--seed={training_seed(name)}"] if seed_index(name) else []
     return [
         lerobot_train_script(),
-        f"--config_path={RECIPES / f'{row}.json'}",
+        f"--config_path={RECIPES / f'{row_of(name)}.json'}",
         f"--dataset.root={data_root}",
         f"--output_dir={run}",
         f"--steps={profile.steps}",
@@ -348,19 +385,22 @@ def fresh_train_command(row: str, profile: Profile, data_root: Path, run: Path) 
         f"--save_freq={profile.save_freq or profile.steps}",
         f"--log_freq={profile.log_freq}",
         *profile.train_args,
+        *seed,
     ]
 
 
 def train_key(row: str, profile: Profile, data_key: dict) -> dict:
-    """What decides a row's model: its recipe's content, the profile's flags and the data. No
-    absolute path: a moved checkout or output folder is not a reason to train again."""
+    """What decides a run's model (`row`: a row, or a row's later seed): its recipe's content, the
+    profile's flags and the data. No absolute path: a moved checkout or output folder is not a
+    reason to train again."""
     flags = fresh_train_command(row, profile, Path("DATA"), Path("RUN"))[2:]  # after --config_path
-    return {"recipe": recipe(row), "flags": flags, "data": data_key}
+    return {"recipe": recipe(row_of(row)), "flags": flags, "data": data_key}
 
 
 def train_stage(row: str, profile: Profile, data_root: Path, run: Path, data_key: dict) -> None:
-    """Trains a row unless it is trained with the same command on the same data; a stopped run
-    with the same settings resumes from its last checkpoint."""
+    """Trains a run (`row`: a row, or a row's later seed) unless it is trained with the same
+    command on the same data; a stopped run with the same settings resumes from its last
+    checkpoint."""
     key = train_key(row, profile, data_key)
     if run.exists() and not finished_with(key_path(run), key, "key"):
         log.info("train %s: %s was trained with other settings or data; training again", row, run)
@@ -451,6 +491,8 @@ def benchmark_settings(
         "poses": poses,
         "tasks": list(profile.validation_tasks if validation else profile.tasks),
         "weathers": ["train"] if validation else list(profile.splits(town)),
+        "weather_plan": "all" if validation else profile.weather_plan,
+        "end_when_blocked_s": profile.end_when_blocked_s,
         "fps": profile.bench_fps,
         "short_route_m": profile.short_route_m,
         "dtype": None if checkpoint is None else dtype,
@@ -462,7 +504,8 @@ def benchmark_settings(
 
 def benchmark_agent(output: Path, settings: dict, checkpoint: Path | None, device: str) -> dict:
     """Drives the profile's routes with a checkpoint (or the expert when None) through the same
-    function as `lerobot-cil benchmark`, and writes its JSON and map."""
+    function as `lerobot-cil benchmark`, and writes its JSON and map; `settings["episode_fields"]`
+    (if any) go into every episode record."""
     from lerobot_cil.sim import benchmark
     from lerobot_cil.sim.agents import ExpertAgent, PolicyAgent
 
@@ -483,10 +526,15 @@ def benchmark_agent(output: Path, settings: dict, checkpoint: Path | None, devic
         settings["fps"],
         route_transform=None if metres is None else (lambda town, route: shorten(town, route, metres)),
         extra_settings={
-            k: settings[k] for k in ("short_route_m", "dtype", "backend", "model", "simulator_version")
+            k: settings[k]
+            for k in ("short_route_m", "dtype", "backend", "model", "simulator_version", "episode_fields")
+            if k in settings
         },
         desc=f"{settings['poses'].capitalize()} {output.parent.name} in {settings['town']}",
         poses=settings["poses"],
+        weather_plan=settings["weather_plan"],
+        end_when_blocked_s=settings["end_when_blocked_s"],
+        episode_fields=settings.get("episode_fields"),
     )
 
 
@@ -548,12 +596,13 @@ class ReproduceConfig:
     }
 
     # tiny: the test's seconds; quick: a 2-core CPU, under an hour; standard: a 2-core CPU, about
-    # 130-150 minutes, 108 paired episodes per town; full: the paper's scale, a GPU.
+    # 3.3 hours, 3 seeds of the two leading rows, 30 poses per town; full: the paper's scale, a GPU.
     profile: str = "quick"
     # The folder for data, runs and results (reused to resume).
     output_dir: str = required()
     # The rows to run, comma-separated, from non_conditional,goal_conditional,branched,
-    # command_input,no_noise,no_augmentation,shallow (default: the profile's).
+    # command_input,no_noise,no_augmentation,shallow (default: the profile's); a row the profile
+    # trains with several seeds runs all of them.
     rows: str = ""
     # The benchmark's start-goal pairs.
     seed: int = 0
@@ -582,6 +631,11 @@ class ReproduceConfig:
         """The rows to run, in the paper's order."""
         rows = comma_list(self.rows) if self.rows else PROFILES[self.profile].rows
         return tuple(r for r in ROWS if r in rows)
+
+    @property
+    def run_list(self) -> tuple[str, ...]:
+        """The training runs of the rows to run: one per row and training seed."""
+        return PROFILES[self.profile].runs(self.row_list)
 
     @property
     def resolved_inference_dtype(self) -> str | None:
@@ -630,7 +684,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as e:  # a failed collect or lerobot-train: say which, keep what is done
         print(f"lerobot-cil reproduce: {e}", file=sys.stderr)
         return 1
-    # Every row benchmarked in this folder with these settings, also by earlier runs with other --rows.
+    # Every run benchmarked in this folder with these settings, also by earlier runs with other --rows.
     rows = current_rows(out, profile, args)
     table = write_report(out, profile, rows, timings)
     print(table)
@@ -645,22 +699,23 @@ def run_stages(
     data_keys = {}
     for spec in {s["name"]: s for s in datasets.values()}.values():
         data_keys[spec["name"]] = timed("collect", collect_stage, spec, profile, out / "data" / spec["name"])
-    for row in args.row_list:
-        name = datasets[row]["name"]
-        timed("train", train_stage, row, profile, out / "data" / name, out / "train" / row, data_keys[name])
-    # Every checkpoint on the validation poses, then the chosen one of each row on the benchmark.
+    runs = args.run_list
+    for run in runs:
+        name = datasets[row_of(run)]["name"]
+        timed("train", train_stage, run, profile, out / "data" / name, out / "train" / run, data_keys[name])
+    # Every checkpoint on the validation poses, then the chosen one of each run on the benchmark.
     timed(
         "validation",
         run_benchmarks,
-        pending(validation_targets(out, profile, args, args.row_list), device),
+        pending(validation_targets(out, profile, args, runs), device),
         args.benchmark.workers,
     )
-    for row in args.row_list:
-        choose_checkpoint(out, profile, args, row)
+    for run in runs:
+        choose_checkpoint(out, profile, args, run)
     timed(
         "benchmark",
         run_benchmarks,
-        pending(benchmark_targets(out, profile, args, args.row_list), device),
+        pending(benchmark_targets(out, profile, args, runs), device),
         args.benchmark.workers,
     )
 
@@ -739,7 +794,7 @@ def benchmark_targets(
     out: Path, profile: Profile, args: ReproduceConfig, rows: tuple[str, ...]
 ) -> list[tuple[str, str, Path, dict, Path | None]]:
     """(agent, town, JSON, settings it must have been made with, checkpoint) of the expert and
-    each row in `rows` that has a trained model."""
+    each training run in `rows` that has a trained model."""
     dtype, backend = args.resolved_inference_dtype, args.benchmark.inference_backend
     targets = []
     for agent in (EXPERT, *rows):
@@ -748,6 +803,8 @@ def benchmark_targets(
             continue
         for town in TOWNS:
             settings = benchmark_settings(town, checkpoint, profile, args.seed, dtype, backend)
+            if agent != EXPERT:
+                settings["episode_fields"] = run_fields(out, agent)
             targets.append((agent, town, out / "bench" / agent / f"{town}.json", settings, checkpoint))
     return targets
 
@@ -757,9 +814,28 @@ def current_rows(out: Path, profile: Profile, args: ReproduceConfig) -> tuple[st
     (the same routes, weathers and inference as the expert's): the only ones the report compares.
     A row benchmarked with another --seed, say, is left out, never paired with the others."""
     finished: dict[str, int] = {}
-    for agent, _, target, settings, _ in benchmark_targets(out, profile, args, ROWS):
+    runs = profile.runs(ROWS)
+    for agent, _, target, settings, _ in benchmark_targets(out, profile, args, runs):
         finished[agent] = finished.get(agent, 0) + finished_with(target, settings)
-    return tuple(r for r in ROWS if finished.get(r) == len(TOWNS))
+    return tuple(r for r in runs if finished.get(r) == len(TOWNS))
+
+
+def run_fields(out: Path, run: str) -> dict:
+    """What every benchmark episode record of a training run says about the model that drove it:
+    its row, training seed, and the checkpoint's step and validation success (None: not
+    validated)."""
+    try:
+        choice = json.loads((out / "val" / run / "choice.json").read_text())
+        step = int(choice["step"])
+        score = choice["validation"][str(step)]
+    except (OSError, ValueError, KeyError):
+        step, score = None, None
+    return {
+        "row": row_of(run),
+        "training_seed": training_seed(run),
+        "checkpoint_step": step,
+        "validation_success": None if score is None else score["success"] / score["episodes"],
+    }
 
 
 def show_progress_log() -> None:

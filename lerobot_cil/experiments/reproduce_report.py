@@ -6,12 +6,13 @@ at any time without running anything again.
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lerobot_cil.experiments.recipes import dataset_of, recipe
+from lerobot_cil.experiments.recipes import dataset_of, recipe, row_of, seed_index, training_seed
 from lerobot_cil.training.train_log import training_curve
 
 # The paper's Table 1 (Codevilla et al., ICRA 2018): success rate % in Town 1 / Town 2, then
@@ -36,6 +37,13 @@ LABELS = {
     "expert": "Expert (ceiling)",
 }
 TOWNS = ("town1", "town2")
+HEADLINE_TASK = "navigation_dynamic"  # the paper's Table 1 column: navigation in traffic
+
+
+def label(run: str) -> str:
+    """A training run's name in the tables: its row's, and its seed after the first."""
+    k = seed_index(run)
+    return LABELS[row_of(run)] + (f" (seed {k + 1})" if k else "")
 
 
 # A car that has covered less than this when its episode ends never got going (see `aggregate`).
@@ -102,43 +110,52 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
-# The paper's claims that Table 1 supports, each as (claim, better row, worse row, towns, tasks,
-# weather split): the rows drive the same episodes, so each is tested paired, episode by episode.
-# None: every task / split the profile has. "Routes with a turn": one_turn and navigation.
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims as a paired test: `better` drives at least as well as `worse` on
+    the episodes of `towns`, `tasks` (None: every task the profile has) and weather `split` (None:
+    both). `primary`: one of the paper's five claims, fixed before the run (the claims register
+    in recipes/RESULTS.md); the others are read as secondary, for their detail."""
+
+    claim: str
+    better: str
+    worse: str
+    towns: tuple[str, ...] = TOWNS
+    tasks: tuple[str, ...] | None = None
+    split: str | None = None
+    primary: str | None = None  # the claim's number among the paper's five
+
+
+# "Routes with a turn": the baselines need no command where there is no choice to make.
 TURN_TASKS = ("one_turn", "navigation", "navigation_dynamic")
-CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], tuple[str, ...] | None, str | None], ...] = (
-    ("branched > command input", "branched", "command_input", TOWNS, None, None),
-    (
+CLAIMS: tuple[Claim, ...] = (
+    Claim(
         "branched > non-conditional on routes with a turn",
         "branched",
         "non_conditional",
-        TOWNS,
-        TURN_TASKS,
-        None,
+        tasks=TURN_TASKS,
+        primary="1a",
     ),
-    (
+    Claim(
         "branched > goal-conditional on routes with a turn",
         "branched",
         "goal_conditional",
-        TOWNS,
-        TURN_TASKS,
-        None,
+        tasks=TURN_TASKS,
+        primary="1b",
     ),
-    # "most in town2": the two towns side by side.
-    ("no noise injection < branched, in town1", "branched", "no_noise", ("town1",), None, None),
-    ("no noise injection < branched, in town2", "branched", "no_noise", ("town2",), None, None),
-    ("no augmentation < branched, in town2", "branched", "no_augmentation", ("town2",), None, None),
-    ("no augmentation < branched, held-out weathers", "branched", "no_augmentation", TOWNS, None, "test"),
-    (
-        "no augmentation < branched, town2 held-out weathers",
-        "branched",
-        "no_augmentation",
-        ("town2",),
-        None,
-        "test",
+    Claim("branched > command input", "branched", "command_input", primary="2"),
+    Claim("no noise injection < branched", "branched", "no_noise", primary="3"),
+    Claim("no augmentation < branched, in town2", "branched", "no_augmentation", ("town2",), primary="4"),
+    Claim("shallow < branched", "branched", "shallow", primary="5"),
+    Claim("branched > command input, in town1", "branched", "command_input", ("town1",)),
+    Claim("branched > command input, in town2", "branched", "command_input", ("town2",)),
+    Claim(
+        "branched > command input, navigation in traffic", "branched", "command_input", tasks=(HEADLINE_TASK,)
     ),
-    ("shallow < branched, in town1", "branched", "shallow", ("town1",), None, None),
-    ("shallow < branched, in town2", "branched", "shallow", ("town2",), None, None),
+    Claim("no noise injection < branched, in town2", "branched", "no_noise", ("town2",)),
+    Claim("no augmentation < branched, held-out weathers", "branched", "no_augmentation", split="test"),
+    Claim("no augmentation < branched, in town1", "branched", "no_augmentation", ("town1",)),
+    Claim("shallow < branched, in town2", "branched", "shallow", ("town2",)),
 )
 
 Outcomes = dict[tuple[str, str, str, str], bool]  # (town, task, route_id, weather) -> success
@@ -160,56 +177,94 @@ def _outcomes(
 
 def sign_test_by_pose(a: Outcomes, b: Outcomes) -> tuple[int, int, float]:
     """The paired test at the level of start-goal poses, for when the weathers of one pose are not
-    independent draws: per pose (town, task, route), which row completed it under more weathers;
-    an exact two-sided sign test over the poses where they differ (ties dropped). Returns (poses
-    where a did better, poses where b did better, p)."""
-    # A pose is (town, route_id): navigation_dynamic drives the navigation poses again.
-    score: dict[tuple[str, str], int] = {}
-    for key, success in a.items():
-        pose = (key[0], key[2])
-        score[pose] = score.get(pose, 0) + int(success) - int(b[key])
-    better = sum(v > 0 for v in score.values())
-    worse = sum(v < 0 for v in score.values())
+    independent draws: per pose (town, route), which row completed it under more weathers (a
+    pose of navigation_dynamic is its navigation pose, driven again); an exact two-sided sign
+    test over the poses where they differ (ties dropped). Returns (poses where a did better,
+    poses where b did better, p)."""
+    return seeded_sign_test_by_pose([a], [b])
+
+
+def seeded_sign_test_by_pose(a: list[Outcomes], b: list[Outcomes]) -> tuple[int, int, float]:
+    """`sign_test_by_pose` with the training seed as a factor: per pose, each row's successes
+    averaged over its seeds (its runs), so a pose counts once however many seeds drove it, and a
+    row ahead at a pose by one lucky seed is ahead by a third of an episode, not one."""
+    score: dict[tuple[str, str], float] = {}
+    for runs, sign in ((a, 1.0), (b, -1.0)):
+        for outcomes in runs:
+            for key, success in outcomes.items():
+                pose = (key[0], key[2])
+                score[pose] = score.get(pose, 0.0) + sign * float(success) / len(runs)
+    better = sum(v > 1e-9 for v in score.values())
+    worse = sum(v < -1e-9 for v in score.values())
     return better, worse, mcnemar_exact(better, worse)
 
 
-def paired_claims(out: Path, rows: tuple[str, ...]) -> list[dict[str, Any]]:
-    """Each claim of `CLAIMS` whose two rows were benchmarked on its episodes: the episodes only
-    the better row completes, only the worse one does, the exact McNemar p-value, and the same
-    question asked per start-goal pose (`sign_test_by_pose`)."""
+def verdict(better: int, worse: int, p: float) -> str:
+    """A claim read from its pose-level test: supported, reversed (the other row ahead), or not
+    resolved, at p < 0.05."""
+    if p < 0.05:
+        return "supported" if better > worse else "reversed"
+    return "not resolved"
+
+
+def paired_claims(out: Path, runs: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Each claim of `CLAIMS` whose two rows were benchmarked on its episodes, every training seed
+    of each row (its runs in `runs`): the episodes only the better row completes, only the worse
+    one does, and the exact McNemar p-value (seeds paired in order where both rows have as many,
+    every seed against every seed otherwise); the same question per start-goal pose, seeds
+    averaged (`seeded_sign_test_by_pose`), which gives the verdict; and each seed's success."""
     claims = []
-    for claim, better, worse, towns, tasks, split in CLAIMS:
-        if better not in rows or worse not in rows:
+    for c in CLAIMS:
+        runs_a = [r for r in runs if row_of(r) == c.better]
+        runs_b = [r for r in runs if row_of(r) == c.worse]
+        if not runs_a or not runs_b:
             continue  # a row this run did not benchmark
-        a, b = _outcomes(out, better, towns, tasks, split), _outcomes(out, worse, towns, tasks, split)
-        if not a or not b or a.keys() != b.keys():
+        a = [_outcomes(out, r, c.towns, c.tasks, c.split) for r in runs_a]
+        b = [_outcomes(out, r, c.towns, c.tasks, c.split) for r in runs_b]
+        head = dict(claim=c.claim, primary=c.primary, better=c.better, worse=c.worse)
+        if not all(a + b) or len({frozenset(o.keys()) for o in a + b}) != 1:
             # Said, not dropped: e.g. a profile without held-out weathers cannot test that claim.
             why = (
-                "no such episodes in this profile" if not a or not b else "the rows drove different episodes"
+                "no such episodes in this profile" if not all(a + b) else "the rows drove different episodes"
             )
             claims.append(
-                dict(claim=claim, episodes=0, untested=why, supported=False, supported_by_poses=False)
+                dict(
+                    **head,
+                    episodes=0,
+                    untested=why,
+                    supported=False,
+                    supported_by_poses=False,
+                    verdict="not tested",
+                )
             )
             continue
-        only_a = sum(a[k] and not b[k] for k in a)
-        only_b = sum(b[k] and not a[k] for k in a)
+        pairs = list(zip(a, b, strict=True)) if len(a) == len(b) else [(x, y) for x in a for y in b]
+        only_a = sum(x[k] and not y[k] for x, y in pairs for k in x)
+        only_b = sum(y[k] and not x[k] for x, y in pairs for k in x)
         p = mcnemar_exact(only_a, only_b)
-        poses_better, poses_worse, p_poses = sign_test_by_pose(a, b)
+        poses_better, poses_worse, p_poses = seeded_sign_test_by_pose(a, b)
+        rate = [[100.0 * sum(o.values()) / len(o) for o in side] for side in (a, b)]
         claims.append(
             dict(
-                claim=claim,
-                episodes=len(a),
-                better_success=100.0 * sum(a.values()) / len(a),
-                worse_success=100.0 * sum(b.values()) / len(b),
+                **head,
+                episodes=len(a[0]),
+                seeds=[len(a), len(b)],
+                better_success=float(np.mean(rate[0])),
+                worse_success=float(np.mean(rate[1])),
+                better_success_by_seed=rate[0],
+                worse_success_by_seed=rate[1],
+                seed_pairs_ahead=sum(x > y for x in rate[0] for y in rate[1]),
+                seed_pairs=len(rate[0]) * len(rate[1]),
                 only_better=only_a,
                 only_worse=only_b,
                 p=p,
                 supported=bool(p < 0.05 and only_a > only_b),
-                poses=len({(k[0], k[2]) for k in a}),
+                poses=len({(k[0], k[2]) for k in a[0]}),
                 poses_better=poses_better,
                 poses_worse=poses_worse,
                 p_poses=p_poses,
                 supported_by_poses=bool(p_poses < 0.05 and poses_better > poses_worse),
+                verdict=verdict(poses_better, poses_worse, p_poses),
             )
         )
     return claims
@@ -234,16 +289,19 @@ def validation_choice(out: Path, row: str) -> dict[str, Any] | None:
 def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str, float]) -> dict[str, Any]:
     agents: dict[str, Any] = {}
     for agent in ("expert", *rows):
-        entry: dict[str, Any] = {"label": LABELS[agent]}
+        entry: dict[str, Any] = {"label": label(agent)}
         for town in TOWNS:
             path = out / "bench" / agent / f"{town}.json"
             entry[town] = aggregate(json.loads(path.read_text())) if path.exists() else None
         if agent != "expert":
+            row = row_of(agent)
             curve = training_curve(out / "train" / f"{agent}.log")
-            data = dataset_of(agent)["name"]
+            data = dataset_of(row)["name"]
             entry.update(
-                recipe=f"recipes/{agent}.json",
-                policy=recipe(agent)["policy"],
+                row=row,
+                training_seed=training_seed(agent),
+                recipe=f"recipes/{row}.json",
+                policy=recipe(row)["policy"],
                 dataset=data,
                 dataset_frames=_frames(out, data),
                 final_loss=curve[-1][1] if curve else None,
@@ -256,7 +314,7 @@ def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str
                             "km_per_infraction_town1",
                             "km_per_infraction_town2",
                         ),
-                        PAPER[agent],
+                        PAPER[row],
                         strict=True,
                     )
                 ),
@@ -265,10 +323,47 @@ def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str
     return {
         "profile": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(profile).items()},
         "agents": agents,
+        "seeds": seed_summary(agents),
         "claims": paired_claims(out, rows),
         "timings_s": timings,
         "note": "success_rate in %, km_per_infraction = km driven / infractions of any kind (null: none)",
     }
+
+
+def _task_rate(cell: dict[str, Any] | None, task: str | None) -> float | None:
+    """Success % of a town's benchmark, over every task (None) or one."""
+    if not cell:
+        return None
+    if task is None:
+        return cell["success_rate"]
+    t = cell["by_task"].get(task)
+    return 100.0 * t["successes"] / t["episodes"] if t else None
+
+
+def seed_summary(agents: dict[str, Any]) -> dict[str, Any]:
+    """Per row trained with several seeds: each seed's success per town (all tasks, and the
+    headline task where the profile has it), their mean, standard deviation and range."""
+    summary: dict[str, Any] = {}
+    rows = [a for a in agents if a != "expert"]
+    for row in dict.fromkeys(agents[a]["row"] for a in rows):
+        runs = [a for a in rows if agents[a]["row"] == row]
+        if len(runs) < 2:
+            continue
+        entry: dict[str, Any] = {"runs": runs, "training_seeds": [agents[a]["training_seed"] for a in runs]}
+        for town in TOWNS:
+            for task in (None, HEADLINE_TASK):
+                rates = [_task_rate(agents[a][town], task) for a in runs]
+                if any(r is None for r in rates):
+                    continue
+                entry[town if task is None else f"{town} {task}"] = {
+                    "by_seed": rates,
+                    "mean": float(np.mean(rates)),
+                    "sd": float(np.std(rates, ddof=1)),
+                    "min": float(min(rates)),
+                    "max": float(max(rates)),
+                }
+        summary[row] = entry
+    return summary
 
 
 def table_markdown(results: dict[str, Any]) -> str:
@@ -280,15 +375,26 @@ def table_markdown(results: dict[str, Any]) -> str:
         "",
         f"Ours: data {data} (town1, training weathers, {p['cameras']}); training {p['steps']} steps of "
         f"batch {p['batch_size']}; benchmark {p['episodes_per_task']} start-goal pose(s) per task "
-        f"({', '.join(p['tasks'])}) and town, each under every weather of its split(s) (town1: "
-        f"{', '.join(p['weathers'])}; town2: {', '.join(p.get('town2_weathers') or p['weathers'])}), "
-        "the same episodes for every row.",
+        f"({', '.join(p['tasks'])}) and town, each under "
+        + ("one weather of each" if p.get("weather_plan") == "rotated" else "every weather of its")
+        + f" split(s) (town1: {', '.join(p['weathers'])}; town2: "
+        f"{', '.join(p.get('town2_weathers') or p['weathers'])}), the same episodes for every row"
+        + (
+            f"; an episode ends as failed once the car has stood still {p['end_when_blocked_s']:g} s "
+            "after a collision."
+            if p.get("end_when_blocked_s")
+            else "."
+        ),
         "Paper: CARLA, 2 h of driving, 50 start-goal pairs at least 1 km apart per town.",
         "Success rate in %; km per infraction of any kind ('>x': none in x km).",
         "",
+    ]
+    headline = HEADLINE_TASK in p["tasks"]
+    lines += [
         "| Model | Success town1 | Success town2 | km/infr. town1 | km/infr. town2 "
-        "| Paper success T1 / T2 | Paper km/infr. T1 / T2 |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        + ("| Navigation in traffic T1 / T2 " if headline else "")
+        + "| Paper success T1 / T2 | Paper km/infr. T1 / T2 |",
+        "|---|---:|---:|---:|---:|" + ("---:|" if headline else "") + "---:|---:|",
     ]
     order = [a for a in results["agents"] if a != "expert"] + ["expert"]
     for agent in order:
@@ -301,7 +407,10 @@ def table_markdown(results: dict[str, Any]) -> str:
                     cells.append("—")
                 else:
                     cells.append(f"{cell['success_rate']:.0f}%" if key == "success" else _km_cell(cell))
-        paper = PAPER.get(agent)
+        if headline:
+            rates = [_task_rate(entry[t], HEADLINE_TASK) for t in TOWNS]
+            cells.append(" / ".join("—" if r is None else f"{r:.0f}%" for r in rates))
+        paper = PAPER.get(row_of(agent))
         paper_cells = (
             [f"{paper[0]:.0f}% / {paper[1]:.0f}%", f"{paper[2]:.2f} / {paper[3]:.2f}"]
             if paper
@@ -334,30 +443,64 @@ def table_markdown(results: dict[str, Any]) -> str:
         spent = ", ".join(f"{k} {v / 60:.1f} min" for k, v in results["timings_s"].items())
         lines.append(f"Wall time (all runs in this folder): {spent}.")
     lines += ["", *_task_table(results, order), "", *_weather_table(results, order)]
+    lines += _seed_table(results)
     if results.get("claims"):
         lines += [
             "",
-            "The paper's claims, tested paired (the same episodes for both rows). By episode: an exact "
-            "McNemar test on the episodes one row completes and the other does not; a start-goal pose "
-            "driven under several weathers gives episodes that are not independent, so this p is "
-            "optimistic. By pose: an exact sign test on the poses one row completes under more "
-            "weathers than the other (ties dropped), the conservative reading:",
+            "The paper's claims, tested paired (the same episodes for both rows; a row trained with "
+            "several seeds enters with all of them). By episode: an exact McNemar test on the "
+            "episodes one row completes and the other does not (seeds paired in order); a start-goal "
+            "pose driven under several weathers, and by several seeds, gives episodes that are not "
+            "independent, so this p is optimistic. By pose: an exact sign test on the poses one row "
+            "completes more often than the other, each row's successes at a pose averaged over its "
+            "seeds (ties dropped): the conservative reading, and the verdict. Claims 1a-5 are the "
+            "paper's five, fixed before the run; the others are secondary:",
             "",
-            "| Claim | episodes | success first / second | only the first | only the second | p "
-            "| poses: first / second better of | p (poses) | supported at p < 0.05 (episodes / poses) |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+            "| # | Claim | episodes | seeds | success first / second | seed pairs first ahead "
+            "| only the first | only the second | p | poses: first / second better of | p (poses) | verdict (poses) |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
         ]
         for c in results["claims"]:
+            number = c.get("primary") or ""
             if c.get("untested"):
-                lines.append(f"| {c['claim']} | not tested: {c['untested']} |" + " — |" * 7)
+                lines.append(f"| {number} | {c['claim']} | not tested: {c['untested']} |" + " — |" * 9)
                 continue
             lines.append(
-                f"| {c['claim']} | {c['episodes']} | {c['better_success']:.0f}% / {c['worse_success']:.0f}% "
+                f"| {number} | {c['claim']} | {c['episodes']} | {c['seeds'][0]} / {c['seeds'][1]} "
+                f"| {c['better_success']:.0f}% / {c['worse_success']:.0f}% "
+                f"| {c['seed_pairs_ahead']} of {c['seed_pairs']} "
                 f"| {c['only_better']} | {c['only_worse']} | {c['p']:.2g} "
                 f"| {c['poses_better']} / {c['poses_worse']} of {c['poses']} | {c['p_poses']:.2g} "
-                f"| {'yes' if c['supported'] else 'no'} / {'yes' if c['supported_by_poses'] else 'no'} |"
+                f"| {c['verdict']} |"
             )
     return "\n".join(lines) + "\n"
+
+
+def _seed_table(results: dict[str, Any]) -> list[str]:
+    """Each seed of the rows trained with several, and their mean, spread and range."""
+    if not results.get("seeds"):
+        return []
+    keys = [k for k in next(iter(results["seeds"].values())) if k not in ("runs", "training_seeds")]
+    lines = [
+        "",
+        "Rows trained with several seeds (success %, each seed, then mean ± standard deviation and range):",
+        "",
+        "| Row | training seeds | " + " | ".join(keys) + " |",
+        "|---|---|" + "---:|" * len(keys),
+    ]
+    for row, entry in results["seeds"].items():
+        cells = []
+        for k in keys:
+            c = entry.get(k)
+            cells.append(
+                "—"
+                if c is None
+                else " / ".join(f"{r:.0f}" for r in c["by_seed"])
+                + f": {c['mean']:.0f} ± {c['sd']:.0f} [{c['min']:.0f}, {c['max']:.0f}]"
+            )
+        seeds = ", ".join(str(x) for x in entry["training_seeds"])
+        lines.append(f"| {LABELS[row]} | {seeds} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _task_table(results: dict[str, Any], order: list[str]) -> list[str]:
@@ -416,7 +559,12 @@ def _weather_table(results: dict[str, Any], order: list[str]) -> list[str]:
         for town, kind, name, split in columns
     ]
     lines = [
-        "Per weather (episodes completed / driven; every pose of the town under each weather):",
+        "Per weather (episodes completed / driven"
+        + (
+            "):"
+            if results["profile"].get("weather_plan") == "rotated"
+            else "; every pose of the town under each weather):"
+        ),
         "",
         "| Model | " + " | ".join(head) + " |",
         "|---|" + "---:|" * len(columns),
@@ -449,10 +597,10 @@ def plot_success(results: dict[str, Any], path: Path) -> None:
         )  # the 95 % Wilson interval
         ax.bar(x + (k - 0.5) * 0.38, ours, 0.38, color=color, label=f"ours, {town} (95 % interval)")
         ax.errorbar(x + (k - 0.5) * 0.38, ours, yerr=errors, fmt="none", ecolor="0.3", capsize=3, lw=1)
-        paper = [PAPER[a][k] if a in PAPER else math.nan for a in agents]
+        paper = [PAPER[row_of(a)][k] if row_of(a) in PAPER else math.nan for a in agents]
         ax.scatter(x + (k - 0.5) * 0.38, paper, marker="_", s=300, color="black", zorder=3)
     ax.scatter([], [], marker="_", s=300, color="black", label="paper (CARLA)")
-    ax.set_xticks(x, [LABELS[a] for a in agents], rotation=30, ha="right")
+    ax.set_xticks(x, [label(a) for a in agents], rotation=30, ha="right")
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     ax.set_title(f"Table 1 in cil_town, profile {results['profile']['name']}")
@@ -473,7 +621,7 @@ def plot_training(out: Path, rows: tuple[str, ...], path: Path) -> None:
         curve = training_curve(out / "train" / f"{row}.log")
         if curve:
             steps, losses = zip(*curve, strict=True)
-            ax.plot(steps, losses, marker="." if len(curve) < 20 else None, label=LABELS[row])
+            ax.plot(steps, losses, marker="." if len(curve) < 20 else None, label=label(row))
     ax.set_xlabel("step")
     ax.set_ylabel("training loss (lerobot-train log)")
     if ax.lines and all(min(line.get_ydata()) > 0 for line in ax.lines):
@@ -498,7 +646,7 @@ def plot_learning(out: Path, rows: tuple[str, ...], batch_size: int, path: Path)
     for ax in axes.flat[len(rows) :]:
         ax.axis("off")
     for ax, row in zip(axes.flat, rows, strict=False):
-        ax.set_title(LABELS[row], fontsize=9)
+        ax.set_title(label(row), fontsize=9)
         ax.set_xlabel("samples seen", fontsize=8)
         curve = training_curve(out / "train" / f"{row}.log")
         if curve:
