@@ -207,14 +207,18 @@ def test_wilson_interval_on_known_values():
 
 
 def test_aggregate_counts_per_task_and_cars_that_never_started():
-    def episode(task, success, distance, infractions=0, weather="clear_noon", split="train"):
+    def episode(
+        task, success, distance, infractions=0, weather="clear_noon", split="train", end=None, stalls=()
+    ):
         return {
             "task": task,
             "weather": weather,
             "split": split,
             "success": success,
+            "end": end or ("goal" if success else "timeout"),
             "distance_m": distance,
             "infractions": {"sidewalk": infractions},
+            "stalls": [list(x) for x in stalls],
         }
 
     cell = aggregate(
@@ -223,10 +227,13 @@ def test_aggregate_counts_per_task_and_cars_that_never_started():
                 episode("straight", True, 80.0),
                 episode("straight", False, 0.2),  # stood still until the timeout
                 episode("one_turn", False, 40.0, infractions=2, weather="wet_sunset", split="test"),
-                episode("one_turn", True, 90.0, weather="wet_sunset", split="test"),
+                episode("one_turn", True, 90.0, weather="wet_sunset", split="test", stalls=[(3.0, 4.5)]),
             ]
         }
     )
+    assert cell["ended_blocked"] == 0 and cell["longest_stall_before_success_s"] == 4.5
+    blocked = aggregate({"episodes": [episode("straight", False, 30.0, end="blocked", stalls=[(2.0, 10.0)])]})
+    assert blocked["ended_blocked"] == 1 and blocked["longest_stall_before_success_s"] == 0.0
     assert cell["successes"] == 2 and cell["success_rate"] == 50.0
     assert cell["by_task"] == {
         "straight": {"successes": 1, "episodes": 2},
@@ -334,6 +341,28 @@ def test_a_claim_with_seeds_averages_them_per_pose_and_reports_each(tmp_path):
     assert claim["verdict"] == "not resolved" and not claim["supported_by_poses"]
     # Episodes, seeds paired in order: (60 vs 40) twice, then (30 vs 100).
     assert (claim["only_better"], claim["only_worse"]) == (2 * 2 * 2 * 2, 2 * 2 * 7)
+
+
+def test_the_paper_claims_combine_their_parts():
+    from lerobot_cil.experiments.reproduce_report import paper_claims
+
+    def claims(**verdicts):
+        return [{"primary": k.replace("c", ""), "verdict": v} for k, v in verdicts.items()]
+
+    both = paper_claims(
+        claims(c1a="supported", c1b="supported", c2="reversed", c3="not resolved", c4="supported")
+    )
+    assert both["verdicts"] == {
+        "1": "supported",
+        "2": "reversed",
+        "3": "not resolved",
+        "4": "supported",
+        "5": "not tested",
+    }
+    assert (both["resolved"], both["tested"]) == (3, 4)
+    assert paper_claims(claims(c1a="supported", c1b="not resolved"))["verdicts"]["1"] == "not resolved"
+    assert paper_claims(claims(c1a="supported", c1b="reversed"))["verdicts"]["1"] == "reversed"
+    assert paper_claims(claims(c1a="supported"))["verdicts"]["1"] == "not tested"  # 1b missing
 
 
 def test_the_pose_level_test_counts_a_pose_once_whatever_its_weathers():

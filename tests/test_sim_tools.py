@@ -494,6 +494,15 @@ def test_the_rotated_weather_plan_drives_every_pose_once_per_split():
         for split, names in (("train", TRAIN_WEATHERS), ("test", TEST_WEATHERS)):
             ws = [e.weather for e in mine if e.split == split]
             assert len(ws) == 4 and set(ws) == set(names)
+    # Over 8 poses every pairing of a training and a held-out weather occurs once.
+    eight = benchmark.benchmark_plan(town, ("one_turn",), 8, 0, ("train", "test"), weather_plan="rotated")
+    pairs = {(e.route_id, e.split): e.weather for e in eight}
+    assert len({(pairs[r, "train"], pairs[r, "test"]) for r, _ in pairs}) == 8
+    # A weather named in two splits is driven once per pose.
+    twice = benchmark.benchmark_plan(
+        town, ("one_turn",), 4, 0, ("train", "clear_noon"), weather_plan="rotated"
+    )
+    assert len(twice) == 4 and len({e.route_id for e in twice}) == 4
     weathers = {(e.route_id, e.split): e.weather for e in rotated if e.task == "navigation"}
     assert weathers == {(e.route_id, e.split): e.weather for e in rotated if e.task == "navigation_dynamic"}
     with pytest.raises(ValueError, match="weather_plan"):

@@ -498,7 +498,7 @@ def test_standing_still_without_a_collision_is_not_blocked():
     counts."""
     town = make_town("town1")
     route = task_route(town, "straight", np.random.default_rng(3))
-    sim = Simulation(town, route, end_when_blocked_s=2.0, time_limit=6.0)
+    sim = Simulation(town, route, end_when_blocked_s=3.0, time_limit=6.0)
     while not (result := sim.step(0.0, 0.0)).done:
         pass
     assert result.end == "timeout" and sim.stalls.stalls == []
@@ -519,3 +519,29 @@ def test_outcome_changes_counts_the_successes_a_rule_would_have_failed():
         "seconds_saved": 25.0,
     }
     assert outcome_changes(episodes, 10.0)["outcomes_changed"] == 1
+
+
+def test_a_stall_counts_from_the_collision_that_caused_it():
+    """A car that waited 9 s and was then touched (a car behind, a walker) has stood still for
+    1 s after a collision, not 10; one that scraped on and stopped counts from the stop."""
+    from lerobot_cil.sim.blocked import StallWatch
+
+    none, hit = {}, {"collision_vehicle": True}
+    waited = StallWatch(0.0, 0.0)
+    for k in range(1, 91):
+        assert waited.update(k / 10, 0.0, 0.0, none, False) == 0.0
+    assert waited.update(9.1, 0.0, 0.0, hit, True) == 0.0
+    assert abs(waited.update(10.1, 0.0, 0.0, none, True) - 1.0) < 1e-9
+    scraped = StallWatch(0.0, 0.0)
+    scraped.update(0.1, 0.5, 0.0, {"collision_static": True}, True)
+    for k in range(2, 51):  # along the wall for 5 s, still touching it
+        scraped.update(k / 10, 1.5 * k, 0.0, none, True)
+    for k in range(51, 121):
+        length = scraped.update(k / 10, 75.0, 0.0, none, True)
+    assert abs(length - 7.0) < 1e-6 and scraped.stalls == [[5.0, 7.0]]
+    with pytest.raises(ValueError, match="at least 3"):
+        Simulation(
+            make_town("town1"),
+            task_route(make_town("town1"), "straight", np.random.default_rng(3)),
+            end_when_blocked_s=1.0,
+        )

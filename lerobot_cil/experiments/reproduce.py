@@ -180,7 +180,7 @@ class Profile:
 # - benchmark: straight, one_turn, navigation and navigation in traffic (the paper's column),
 #   10 poses each per town, each pose under one training and one held-out weather (rotated, so
 #   every weather is driven): 80 episodes per run and town, 30 poses per town where the CoRL2017
-#   plan of the same cost drives 13 (outcomes follow the pose, not the weather: 10-14 of the 18
+#   plan of the same cost drives 10 (outcomes follow the pose, not the weather: 10-14 of the 18
 #   poses per town of the f767935 run were all-or-nothing across their 6 weathers). A learned
 #   policy drove ~340 steps/s in two onnxruntime processes, 48 simulated s an episode in town1
 #   and 82 in town2 (the demo checkpoint, validation poses, 145 episodes); a car stopped by a

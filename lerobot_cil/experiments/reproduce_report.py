@@ -93,6 +93,12 @@ def aggregate(result: dict[str, Any]) -> dict[str, Any]:
         "by_weather": weathers,
         "by_split": splits,
         "never_moved": int(sum(e["distance_m"] < NEVER_MOVED_M for e in episodes)),
+        # The blocked rule's margin (sim/blocked.py): episodes it ended, and the longest stand-still
+        # after a collision that a car drove out of to its goal (it must stay below the rule's time).
+        "ended_blocked": int(sum(e["end"] == "blocked" for e in episodes)),
+        "longest_stall_before_success_s": max(
+            (length for e in episodes if e["success"] for _, length in e.get("stalls", [])), default=0.0
+        ),
         "km_driven": km,
         "infractions": infractions,
         "km_per_infraction": km / infractions if infractions else None,
@@ -185,9 +191,11 @@ def sign_test_by_pose(a: Outcomes, b: Outcomes) -> tuple[int, int, float]:
 
 
 def seeded_sign_test_by_pose(a: list[Outcomes], b: list[Outcomes]) -> tuple[int, int, float]:
-    """`sign_test_by_pose` with the training seed as a factor: per pose, each row's successes
-    averaged over its seeds (its runs), so a pose counts once however many seeds drove it, and a
-    row ahead at a pose by one lucky seed is ahead by a third of an episode, not one."""
+    """`sign_test_by_pose` over several training seeds of each row: per pose, each row's successes
+    averaged over its seeds (its runs), so that a pose counts once however many seeds drove it.
+    Give both rows as many seeds: if the two rows are equally good, the sign of the difference
+    is then as likely + as -; with 3 seeds against 1 it is not (at a pose either completes one
+    time in five, the 3-seed mean is above the single outcome twice as often as below it)."""
     score: dict[tuple[str, str], float] = {}
     for runs, sign in ((a, 1.0), (b, -1.0)):
         for outcomes in runs:
@@ -207,12 +215,43 @@ def verdict(better: int, worse: int, p: float) -> str:
     return "not resolved"
 
 
+def paper_claims(claims: list[dict[str, Any]]) -> dict[str, Any]:
+    """The paper's five claims from their tests (`Claim.primary`): a claim with parts (1a, 1b) is
+    supported when every part is, reversed when any part is, otherwise not resolved; one whose
+    tests are missing from this run is not tested. Counts the resolved ones."""
+    parts: dict[str, list[str]] = {}
+    for c in claims:
+        if c.get("primary"):
+            parts.setdefault(c["primary"].rstrip("ab"), []).append(c["verdict"])
+    verdicts = {}
+    for number in ("1", "2", "3", "4", "5"):
+        found = parts.get(number, [])
+        needed = 2 if number == "1" else 1
+        if len(found) < needed or "not tested" in found:
+            verdicts[number] = "not tested"
+        elif "reversed" in found:
+            verdicts[number] = "reversed"
+        elif all(v == "supported" for v in found):
+            verdicts[number] = "supported"
+        else:
+            verdicts[number] = "not resolved"
+    resolved = sum(v in ("supported", "reversed") for v in verdicts.values())
+    return {
+        "verdicts": verdicts,
+        "resolved": resolved,
+        "tested": sum(v != "not tested" for v in verdicts.values()),
+    }
+
+
 def paired_claims(out: Path, runs: tuple[str, ...]) -> list[dict[str, Any]]:
-    """Each claim of `CLAIMS` whose two rows were benchmarked on its episodes, every training seed
-    of each row (its runs in `runs`): the episodes only the better row completes, only the worse
-    one does, and the exact McNemar p-value (seeds paired in order where both rows have as many,
-    every seed against every seed otherwise); the same question per start-goal pose, seeds
-    averaged (`seeded_sign_test_by_pose`), which gives the verdict; and each seed's success."""
+    """Each claim of `CLAIMS` whose two rows were benchmarked on its episodes, on the training
+    seeds both rows have (seed k of one against seed k of the other: 3 against 3 for branched and
+    command input, the first seed of branched against the one of a row trained once): the
+    episodes only the better row completes, only the worse one does, and the exact McNemar
+    p-value (seeds paired in order); the same question per start-goal pose, seeds averaged
+    (`seeded_sign_test_by_pose`), which gives the verdict; each seed's success; and, for a row
+    with more seeds than the other, the verdict of each of its further seeds against the other
+    row (`other_seeds`, a check of the verdict's robustness, not a test of its own)."""
     claims = []
     for c in CLAIMS:
         runs_a = [r for r in runs if row_of(r) == c.better]
@@ -238,12 +277,16 @@ def paired_claims(out: Path, runs: tuple[str, ...]) -> list[dict[str, Any]]:
                 )
             )
             continue
-        pairs = list(zip(a, b, strict=True)) if len(a) == len(b) else [(x, y) for x in a for y in b]
+        n = min(len(a), len(b))
+        extra = [([x], b[:n]) for x in a[n:]] + [(a[:n], [y]) for y in b[n:]]
+        a, b = a[:n], b[:n]
+        pairs = list(zip(a, b, strict=True))
         only_a = sum(x[k] and not y[k] for x, y in pairs for k in x)
         only_b = sum(y[k] and not x[k] for x, y in pairs for k in x)
         p = mcnemar_exact(only_a, only_b)
         poses_better, poses_worse, p_poses = seeded_sign_test_by_pose(a, b)
         rate = [[100.0 * sum(o.values()) / len(o) for o in side] for side in (a, b)]
+        other_seeds = [verdict(*seeded_sign_test_by_pose(x, y)) for x, y in extra]
         claims.append(
             dict(
                 **head,
@@ -265,6 +308,8 @@ def paired_claims(out: Path, runs: tuple[str, ...]) -> list[dict[str, Any]]:
                 p_poses=p_poses,
                 supported_by_poses=bool(p_poses < 0.05 and poses_better > poses_worse),
                 verdict=verdict(poses_better, poses_worse, p_poses),
+                seeds_benchmarked=[len(runs_a), len(runs_b)],
+                other_seeds=other_seeds,
             )
         )
     return claims
@@ -324,7 +369,8 @@ def collect_results(out: Path, profile, rows: tuple[str, ...], timings: dict[str
         "profile": {k: list(v) if isinstance(v, tuple) else v for k, v in vars(profile).items()},
         "agents": agents,
         "seeds": seed_summary(agents),
-        "claims": paired_claims(out, rows),
+        "claims": (claims := paired_claims(out, rows)),
+        "paper_claims": paper_claims(claims),
         "timings_s": timings,
         "note": "success_rate in %, km_per_infraction = km driven / infractions of any kind (null: none)",
     }
@@ -444,11 +490,28 @@ def table_markdown(results: dict[str, Any]) -> str:
         lines.append(f"Wall time (all runs in this folder): {spent}.")
     lines += ["", *_task_table(results, order), "", *_weather_table(results, order)]
     lines += _seed_table(results)
+    if p.get("end_when_blocked_s"):
+        cells = [results["agents"][a][t] for a in order for t in TOWNS if results["agents"][a][t]]
+        lines += [
+            "",
+            f"Episodes ended as blocked ({p['end_when_blocked_s']:g} s still after a collision): "
+            f"{sum(c['ended_blocked'] for c in cells)} of {sum(c['episodes'] for c in cells)}; the longest "
+            "stand-still after a collision that a car drove out of to reach its goal: "
+            f"{max(c['longest_stall_before_success_s'] for c in cells):.1f} s.",
+        ]
     if results.get("claims"):
+        verdicts = results["paper_claims"]["verdicts"]
+        lines += [
+            "",
+            "The paper's five claims (1: 1a and 1b both): "
+            + "; ".join(f"{k} {v}" for k, v in verdicts.items())
+            + f". Resolved: {results['paper_claims']['resolved']} of 5.",
+        ]
         lines += [
             "",
             "The paper's claims, tested paired (the same episodes for both rows; a row trained with "
-            "several seeds enters with all of them). By episode: an exact McNemar test on the "
+            "several seeds enters with the seeds the other row has too, seed k against seed k; a "
+            "further seed is checked alone, last column). By episode: an exact McNemar test on the "
             "episodes one row completes and the other does not (seeds paired in order); a start-goal "
             "pose driven under several weathers, and by several seeds, gives episodes that are not "
             "independent, so this p is optimistic. By pose: an exact sign test on the poses one row "
@@ -457,13 +520,14 @@ def table_markdown(results: dict[str, Any]) -> str:
             "paper's five, fixed before the run; the others are secondary:",
             "",
             "| # | Claim | episodes | seeds | success first / second | seed pairs first ahead "
-            "| only the first | only the second | p | poses: first / second better of | p (poses) | verdict (poses) |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+            "| only the first | only the second | p | poses: first / second better of | p (poses) "
+            "| verdict (poses) | further seeds, each alone |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|",
         ]
         for c in results["claims"]:
             number = c.get("primary") or ""
             if c.get("untested"):
-                lines.append(f"| {number} | {c['claim']} | not tested: {c['untested']} |" + " — |" * 9)
+                lines.append(f"| {number} | {c['claim']} | not tested: {c['untested']} |" + " — |" * 10)
                 continue
             lines.append(
                 f"| {number} | {c['claim']} | {c['episodes']} | {c['seeds'][0]} / {c['seeds'][1]} "
@@ -471,7 +535,7 @@ def table_markdown(results: dict[str, Any]) -> str:
                 f"| {c['seed_pairs_ahead']} of {c['seed_pairs']} "
                 f"| {c['only_better']} | {c['only_worse']} | {c['p']:.2g} "
                 f"| {c['poses_better']} / {c['poses_worse']} of {c['poses']} | {c['p_poses']:.2g} "
-                f"| {c['verdict']} |"
+                f"| {c['verdict']} | {', '.join(c['other_seeds']) or '—'} |"
             )
     return "\n".join(lines) + "\n"
 

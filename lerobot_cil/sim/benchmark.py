@@ -14,7 +14,7 @@ with `--end_when_blocked_s=S`, does standing still for S seconds after a collisi
 lists such `stalls` either way, so the rule can be checked against outcomes). `--weather_plan=
 rotated` drives each pose under one weather of each split instead of all of them. Reported:
 success % per task, per weather and pooled, and km driven per infraction (collision with a
-vehicle / pedestrian / static object, opposite lane, sidewalk), counted as onsets with 1 s of
+vehicle / pedestrian / static object, opposite lane, sidewalk), counted as onsets with 2 s of
 hysteresis; as a table, a JSON file (one record per episode) and a top-down map of the routes.
 Policies drive with float32 batch-1 inference unless `--policy.inference_dtype` says otherwise.
 
@@ -36,6 +36,7 @@ from tqdm import tqdm
 from lerobot_cil.cli import comma_list, parse_config
 from lerobot_cil.runtime.machine import available_cores
 from lerobot_cil.runtime.processes import set_torch_threads, threads_per_worker, worker_pool
+from lerobot_cil.sim.blocked import RECORD_MIN_S
 from lerobot_cil.sim.infractions import INFRACTION_NAMES
 from lerobot_cil.sim.planner import Route
 from lerobot_cil.sim.tasks import TASKS, pose_set, task_poses, task_traffic
@@ -170,14 +171,24 @@ def benchmark_plan(
                 plan.append(EpisodeSpec(task, route, route_id, name, split_of(name), seed * 100_003 + k))
         return plan
     if weather_plan == "rotated":
-        # A pose of navigation_dynamic has its navigation pose's weathers: the two tasks differ
-        # only by the traffic. Split by split, so a town's episodes of one split are contiguous.
+        # Split by split (a weather named twice is driven once), so that a town's episodes of one
+        # split are contiguous. A pose of navigation_dynamic has its navigation pose's weathers:
+        # the two tasks differ only by the traffic. The second split turns once more every time
+        # the first has gone round, so every pairing of a training and a held-out weather occurs
+        # (k: 0-7 gives the 8 pairs of 4 and 2), not half of them.
+        used: set[str] = set()
+        groups = []  # the weathers of each split, none twice
         for split in splits:
-            names = list(dict.fromkeys(weather_names(split)))
+            names = [w for w in dict.fromkeys(weather_names(split)) if w not in used]
+            used.update(names)
+            if names:
+                groups.append(names)
+        for j, names in enumerate(groups):
             for task in tasks:
                 key = pose_set(task)
                 for k, route in enumerate(sets[key]):
-                    name = names[(k + TASKS.index(key)) % len(names)]
+                    turn = k + TASKS.index(key)
+                    name = names[(turn + (turn // len(groups[0]) if j else 0)) % len(names)]
                     seed_k = seed * 100_003 + k
                     plan.append(EpisodeSpec(task, route, f"{key}-{k:03d}", name, split_of(name), seed_k))
         return plan
@@ -621,8 +632,10 @@ class BenchmarkConfig:
             raise ValueError(
                 f"unknown --weather_plan={self.weather_plan}; choose from {', '.join(WEATHER_PLANS)}"
             )
-        if self.end_when_blocked_s < 0:
-            raise ValueError(f"--end_when_blocked_s must be >= 0 (0: off), got {self.end_when_blocked_s}")
+        if self.end_when_blocked_s != 0 and self.end_when_blocked_s < RECORD_MIN_S:
+            raise ValueError(
+                f"--end_when_blocked_s must be 0 (off) or at least {RECORD_MIN_S:g} s, got {self.end_when_blocked_s}"
+            )
         if self.poses not in POSE_SETS:
             raise ValueError(f"unknown --poses={self.poses}; choose from {', '.join(POSE_SETS)}")
         if self.policy.path and not (Path(self.policy.path) / "config.json").is_file():

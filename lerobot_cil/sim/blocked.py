@@ -28,20 +28,27 @@ class StallWatch:
         self.last_collision: float | None = None  # when the latest collision began
         self.stalls: list[list[float]] = []  # [start s, length s] of each recorded spell
 
-    def update(self, t: float, x: float, y: float, onsets: dict[str, bool]) -> float:
-        """After the step that ends at time `t`: the length of the still spell that a collision
-        caused and that lasts now (0 if none)."""
+    def update(self, t: float, x: float, y: float, onsets: dict[str, bool], touching: bool) -> float:
+        """After the step that ends at time `t` (`touching`: the car is in contact with something
+        now): how long the car has stood still since a collision stopped it (0 if it has not).
+        A collision that began while the car already stood (it waited, then was touched) counts
+        from its own start, not from the wait's; one that began while the car still moved (it
+        scraped along, then stopped) counts from the stop."""
         if any(onsets.get(name, False) for name in COLLISIONS):
             self.last_collision = t
         if math.hypot(x - self.anchor[0], y - self.anchor[1]) > STILL_RADIUS_M:
             self.anchor, self.since = (x, y), t
-        caused = self.last_collision is not None and self.last_collision >= self.since - COLLISION_SLACK_S
-        length = t - self.since if caused else 0.0
-        if length >= RECORD_MIN_S:
-            if self.stalls and self.stalls[-1][0] == round(self.since, 3):
+        if self.last_collision is None:
+            return 0.0
+        if not (touching or self.last_collision >= self.since - COLLISION_SLACK_S):
+            return 0.0  # the car came to rest long after its last collision, and touches nothing
+        start = max(self.since, self.last_collision)
+        length = t - start
+        if length >= RECORD_MIN_S - 1e-9:
+            if self.stalls and self.stalls[-1][0] == round(start, 3):
                 self.stalls[-1][1] = round(length, 3)
             else:
-                self.stalls.append([round(self.since, 3), round(length, 3)])
+                self.stalls.append([round(start, 3), round(length, 3)])
         return length
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from lerobot_cil.contract import COMMAND_COLUMN, HEADING_COLUMN, SPEED_COLUMN
 from lerobot_cil.sim import kernels
-from lerobot_cil.sim.blocked import StallWatch
+from lerobot_cil.sim.blocked import RECORD_MIN_S, StallWatch
 from lerobot_cil.sim.collisions import BodyCollider
 from lerobot_cil.sim.episode_log import EpisodeLog
 from lerobot_cil.sim.infractions import InfractionCounter, Infractions, check
@@ -105,6 +105,11 @@ class Simulation:
     def __post_init__(self) -> None:
         if self.fps <= 0:
             raise ValueError(f"fps must be positive, got {self.fps}")
+        if self.end_when_blocked_s is not None and self.end_when_blocked_s < RECORD_MIN_S:
+            # Shorter spells are not recorded: an episode ended by one would not show why.
+            raise ValueError(
+                f"end_when_blocked_s must be at least {RECORD_MIN_S} s, got {self.end_when_blocked_s}"
+            )
         start, tangent = self.route.path.points[0], self.route.path.tangents[0]
         self.ego = Vehicle(
             VehicleState(float(start[0]), float(start[1]), float(np.arctan2(tangent[1], tangent[0])))
@@ -263,7 +268,7 @@ class Simulation:
         self.log.update(position, self._ego_heading(), self.command, self.walkers.positions())
         success = self.distance_to_goal() <= SUCCESS_RADIUS
         timed_out = (not success) and self.time >= self.time_limit
-        still = self.stalls.update(self.time, x, y, onsets)
+        still = self.stalls.update(self.time, x, y, onsets, any(self.collider.contacts.touching.values()))
         blocked = (
             not success and self.end_when_blocked_s is not None and still >= self.end_when_blocked_s - 1e-9
         )
