@@ -208,10 +208,12 @@ def test_arming_by_command_is_refused_off_neutral_or_in_radio_failsafe_unless_fo
                 return c.recv("COMMAND_ACK").result
 
             c.override([1700, *IGNORE_8[1:], *ZERO_10])  # the companion steering
-            assert wait_until(lambda: rover.overridden() == [1], 1.0)
+            # Until the autopilot's next loop reads it, the override is stored but not its input
+            # (RC_Channels::read_input, as ArduPilot): wait for the input, not the store.
+            assert wait_until(lambda: rover.overridden() == [1] and rover.rc_in()[0] == 1700, 1.0)
             assert arm() == 4 and rover.log[-1] == "Arm: Roll (RC1) is not neutral"  # MAV_RESULT_FAILED
             c.override([0, *IGNORE_8[1:], *ZERO_10])
-            assert wait_until(lambda: rover.overridden() == [], 1.0)
+            assert wait_until(lambda: rover.overridden() == [] and rover.rc_in()[0] == 1500, 1.0)
             rover.radio_lost = True  # no input for 0.5 s refuses arming, before FS_TIMEOUT (1.5 s)
             time.sleep(fake_autopilot.RADIO_TIMEOUT_S + 0.2)
             assert not rover.failsafe and arm() == 4
